@@ -60,6 +60,10 @@ class Task(abc.ABC):
         """The simulator's own seeded generator (seeded by ``env.set_seed``), used for parameter draws."""
         return base_env._env.unwrapped.np_random
 
+    def unstable(self, base_env) -> bool:
+        """Whether the simulator went unstable in the last step (e.g. MuJoCo warnings); default never."""
+        return False
+
     def parameter_shape(self, name: str) -> tuple[int, ...]:
         """Shape of one parameter value (``()`` for scalars, ``(6,)`` for the crippled mask)."""
         return ()

@@ -1,0 +1,187 @@
+"""Gymnasium MuJoCo v5 environments reshaped to the CaDM paper's tasks.
+
+Each class subclasses gymnasium's v5 environment (and so uses gymnasium's bundled XML model)
+and overrides the observation, the reward and the termination:
+
+* :class:`CaDMHalfCheetahEnv` -- 18-d PETS observation ``[(x_t - x_{t-1}) / dt, qpos[1:], qvel]``,
+  reward ``obs'[0] - 0.1 |a|^2``, never terminates; an actuator mask (all ones by default)
+  multiplies the commanded action before it reaches the simulator (CrippledHalfCheetah).
+* :class:`CaDMAntEnv` -- 28-d observation ``[torso x-velocity, qpos[2:], qvel]``,
+  reward ``obs'[0] - 0.005 |a|^2 + 0.05``, never terminates (no contact cost).
+* :class:`CaDMSlimHumanoidEnv` -- 45-d observation ``[qpos[2:], qvel]``; the agent's action is in
+  ``[-1, 1]^17`` and is rescaled to the model's ``ctrlrange`` ``[-0.4, 0.4]`` (``ctrl = 0.4 a``);
+  reward ``(0.25 / dt) qvel'[0] - 0.1 |ctrl|^2 + 5 [1 <= z' <= 2]``, never terminates.
+
+Observations are float32. Every reward is a function of ``(obs, action, next_obs)`` only, so the
+tasks' batched torch rewards equal it on real transitions. Nominal ``body_mass`` and
+``dof_damping`` are copied once at construction (``nominal_body_mass``, ``nominal_dof_damping``)
+so physics parameters are always applied as nominal x multiplier. ``last_step_warned`` tells
+whether MuJoCo raised any warning during the last :meth:`step`.
+
+Example:
+    >>> env = CaDMHalfCheetahEnv()
+    >>> obs, _ = env.reset(seed=0)
+    >>> obs.shape, obs.dtype
+    ((18,), dtype('float32'))
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import utils
+from gymnasium.envs.mujoco.ant_v5 import AntEnv
+from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
+from gymnasium.spaces import Box
+
+HALFCHEETAH_CTRL_COST = 0.1
+ANT_CTRL_COST = 0.005
+ANT_ALIVE_BONUS = 0.05
+HUMANOID_ACTION_SCALE = 0.4
+HUMANOID_VELOCITY_WEIGHT = 0.25
+HUMANOID_CTRL_COST = 0.1
+HUMANOID_ALIVE_BONUS = 5.0
+HUMANOID_HEALTHY_Z = (1.0, 2.0)
+
+
+def unwrap_mujoco_env(env):
+    """The innermost gymnasium MuJoCo env behind a TorchRL ``GymWrapper``/``TransformedEnv`` or gymnasium wrappers.
+
+    Args:
+        env: a TorchRL env (``TransformedEnv``, ``GymWrapper``) or a gymnasium env (wrapped or not).
+
+    Example:
+        >>> unwrap_mujoco_env(CaDMAntEnv()).model.nu
+        8
+    """
+    while hasattr(env, "base_env"):  # TorchRL TransformedEnv
+        env = env.base_env
+    if hasattr(env, "_env"):  # TorchRL GymWrapper
+        env = env._env
+    env = getattr(env, "unwrapped", env)
+    if not hasattr(env, "model") or not hasattr(env, "data"):
+        raise ValueError(f"{type(env).__name__} is not a MuJoCo environment (no model/data)")
+    return env
+
+
+class _CaDMMujocoMixin:
+    """Shared bookkeeping: nominal physics, float32 observation space, warning tracking."""
+
+    def _cadm_setup(self, obs_dim: int) -> None:
+        self.nominal_body_mass = self.model.body_mass.copy()
+        self.nominal_dof_damping = self.model.dof_damping.copy()
+        self.observation_space = Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
+        self.last_step_warned = False
+
+    def _simulate(self, ctrl: np.ndarray) -> None:
+        """Advance ``frame_skip`` substeps and record whether MuJoCo warned meanwhile."""
+        self.data.warning.number[:] = 0
+        self.do_simulation(ctrl, self.frame_skip)
+        self.last_step_warned = bool(self.data.warning.number.any())
+
+    def state_is_finite(self) -> bool:
+        return bool(np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all())
+
+
+class CaDMHalfCheetahEnv(_CaDMMujocoMixin, HalfCheetahEnv):
+    """HalfCheetah with the PETS observation and reward, and an actuator mask for crippling.
+
+    Args:
+        **kwargs: forwarded to gymnasium's ``HalfCheetahEnv`` (e.g. ``render_mode``).
+
+    Attributes:
+        actuator_mask: float array of shape ``(6,)``; the simulator receives ``action * actuator_mask``.
+            The control cost is charged on the *commanded* action (what the agent and the planner see).
+    """
+
+    obs_dim = 18
+
+    def __init__(self, **kwargs):
+        self._x_velocity = 0.0
+        super().__init__(**kwargs)
+        utils.EzPickle.__init__(self, **kwargs)
+        self._cadm_setup(self.obs_dim)
+        self.actuator_mask = np.ones(self.model.nu)
+
+    def _get_obs(self):
+        return np.concatenate(([self._x_velocity], self.data.qpos[1:], self.data.qvel)).astype(np.float32)
+
+    def reset_model(self):
+        self._x_velocity = 0.0
+        return super().reset_model()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        x_before = self.data.qpos[0]
+        self._simulate(action * self.actuator_mask)
+        self._x_velocity = (self.data.qpos[0] - x_before) / self.dt
+        ctrl_cost = HALFCHEETAH_CTRL_COST * float(np.sum(np.square(action)))
+        reward = self._x_velocity - ctrl_cost
+        info = {"x_velocity": self._x_velocity, "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), reward, False, False, info
+
+
+class CaDMAntEnv(_CaDMMujocoMixin, AntEnv):
+    """Ant with the CaDM observation (torso x-velocity first) and reward, no termination.
+
+    Args:
+        **kwargs: forwarded to gymnasium's ``AntEnv``.
+    """
+
+    obs_dim = 28
+
+    def __init__(self, **kwargs):
+        self._x_velocity = 0.0
+        super().__init__(**kwargs)
+        utils.EzPickle.__init__(self, **kwargs)
+        self._cadm_setup(self.obs_dim)
+
+    def _get_obs(self):
+        return np.concatenate(([self._x_velocity], self.data.qpos[2:], self.data.qvel)).astype(np.float32)
+
+    def reset_model(self):
+        self._x_velocity = 0.0
+        return super().reset_model()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        x_before = self.get_body_com("torso")[0]
+        self._simulate(action)
+        self._x_velocity = (self.get_body_com("torso")[0] - x_before) / self.dt
+        ctrl_cost = ANT_CTRL_COST * float(np.sum(np.square(action)))
+        reward = self._x_velocity - ctrl_cost + ANT_ALIVE_BONUS
+        info = {"x_velocity": self._x_velocity, "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), reward, False, False, info
+
+
+class CaDMSlimHumanoidEnv(_CaDMMujocoMixin, HumanoidEnv):
+    """Gymnasium's humanoid (timestep 0.003, frame_skip 5) with the 45-d SlimHumanoid observation.
+
+    The action space is ``[-1, 1]^17``; the simulator receives ``ctrl = 0.4 * clip(a, -1, 1)`` (the
+    model's ``ctrlrange`` is ``[-0.4, 0.4]``), as the original's action-normalizing wrapper did.
+
+    Args:
+        **kwargs: forwarded to gymnasium's ``HumanoidEnv``.
+    """
+
+    obs_dim = 45
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        utils.EzPickle.__init__(self, **kwargs)
+        self._cadm_setup(self.obs_dim)
+        self.action_space = Box(-1.0, 1.0, shape=(self.model.nu,), dtype=np.float32)
+
+    def _get_obs(self):
+        return np.concatenate((self.data.qpos[2:], self.data.qvel)).astype(np.float32)
+
+    def step(self, action):
+        ctrl = HUMANOID_ACTION_SCALE * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._simulate(ctrl)
+        z = self.data.qpos[2]
+        velocity = HUMANOID_VELOCITY_WEIGHT / self.dt * self.data.qvel[0]
+        ctrl_cost = HUMANOID_CTRL_COST * float(np.sum(np.square(ctrl)))
+        alive = HUMANOID_ALIVE_BONUS * float(HUMANOID_HEALTHY_Z[0] <= z <= HUMANOID_HEALTHY_Z[1])
+        reward = velocity - ctrl_cost + alive
+        info = {"x_velocity": float(self.data.qvel[0]), "reward_ctrl": -ctrl_cost, "reward_alive": alive}
+        return self._get_obs(), reward, False, False, info

@@ -27,7 +27,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from torchrl_cadm.envs.base import Task, check_regime, register_task
+from torchrl_cadm.envs.base import Task, register_task
 from torchrl_cadm.envs.mujoco import gym_envs as G
 from torchrl_cadm.envs.presets import TASK_PRESETS
 
@@ -178,13 +178,17 @@ def crippled_mask(indices, num_actuators: int = 6) -> np.ndarray:
 class CrippledHalfCheetahTask(_CheetahFunctions, MujocoTask):
     """HalfCheetah whose crippled actuators receive a zero command.
 
-    ``crippled`` is a float mask of shape ``(6,)`` (1 = crippled). The regime corners list the
-    masks (converted from the presets' index lists). The control cost is charged on the commanded
+    ``crippled`` is a float mask of shape ``(6,)`` (1 = crippled). The presets list the crippled
+    actuators' indices; ``Task.encode_parameter`` (or :func:`crippled_mask`) turns them into the mask
+    that :meth:`set_physics` takes and ``("physics", "crippled")`` holds. The control cost is charged on the commanded
     action -- the one the agent chose and the planner sees -- so the planner's reward, which cannot
     know the mask, equals the env's.
 
     Example:
-        >>> CrippledHalfCheetahTask().regime_corners("extreme")[0]["crippled"][0]
+        >>> task = CrippledHalfCheetahTask()
+        >>> env = task.make_base_env()
+        >>> task.set_physics(env, {"crippled": crippled_mask([4, 5])})
+        >>> task.get_physics(env)["crippled"]
         array([0., 0., 0., 0., 1., 1.])
     """
 
@@ -199,10 +203,6 @@ class CrippledHalfCheetahTask(_CheetahFunctions, MujocoTask):
         if name != "crippled":
             raise ValueError(f"unknown parameter {name!r} for task {self.name!r}; valid parameters: crippled")
         return (self.action_dim,)
-
-    def regime_corners(self, regime: str) -> list[dict[str, list]]:
-        corners = TASK_PRESETS[self.name]["regimes"][check_regime(regime)]
-        return [{"crippled": [crippled_mask(v, self.action_dim) for v in c["crippled"]]} for c in corners]
 
     def _apply(self, env, params) -> None:
         if "crippled" in params:

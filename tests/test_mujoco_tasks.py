@@ -1,0 +1,276 @@
+"""MuJoCo tasks: metadata, physics round trips, reward equality, crippling, instability."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_cadm.envs import get_task, task_names
+from torchrl_cadm.envs import mujoco_tasks as mt
+from torchrl_cadm.envs.mujoco.gym_envs import HUMANOID_ACTION_SCALE, unwrap_mujoco_env
+from torchrl_cadm.envs.presets import REGIMES
+
+TASKS = ["halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid"]
+DIMS = {  # obs, action, model input obs
+    "halfcheetah": (18, 6, 18),
+    "crippled_halfcheetah": (18, 6, 18),
+    "ant": (28, 8, 27),
+    "slim_humanoid": (45, 17, 45),
+}
+
+
+@pytest.fixture(scope="module")
+def envs():
+    out = {name: get_task(name).make_base_env() for name in TASKS}
+    yield out
+    for env in out.values():
+        env.close()
+
+
+def _encode(task, name, value):
+    if task.parameter_shape(name) == ():
+        return np.asarray(value, dtype=np.float64)
+    return mt.crippled_mask(value, task.action_dim)
+
+
+def _draw(task, regime, rng):
+    corners = task.regime_corners(regime)
+    corner = corners[rng.integers(len(corners))]
+    return {n: _encode(task, n, corner[n][rng.integers(len(corner[n]))]) for n in task.parameter_names}
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_metadata_matches_env(name, envs):
+    task, env = get_task(name), envs[name]
+    obs_dim, act_dim, proc_dim = DIMS[name]
+    assert name in task_names()
+    assert (task.obs_dim, task.action_dim, task.proc_obs_dim) == (obs_dim, act_dim, proc_dim)
+    assert env.observation_spec["observation"].shape == (obs_dim,)
+    assert env.observation_spec["observation"].dtype == torch.float32
+    assert env.action_spec.shape == (act_dim,)
+    assert float(env.action_spec.space.low.min()) == task.action_low == -1.0
+    assert float(env.action_spec.space.high.max()) == task.action_high == 1.0
+    assert task.episode_length == 1000
+    assert not task.discrete
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_physics_round_trip_changes_model(name, envs):
+    task, env = get_task(name), envs[name]
+    sim = unwrap_mujoco_env(env)
+    rng = np.random.default_rng(1)
+    for regime in REGIMES:
+        params = _draw(task, regime, rng)
+        task.set_physics(env, params)
+        got = task.get_physics(env)
+        assert set(got) == set(task.parameter_names)
+        for key, value in params.items():
+            np.testing.assert_allclose(got[key], value, rtol=1e-12)
+        if "mass" in params and name != "ant":
+            np.testing.assert_allclose(sim.model.body_mass, sim.nominal_body_mass * params["mass"])
+        if "damping" in params:
+            np.testing.assert_allclose(sim.model.dof_damping, sim.nominal_dof_damping * params["damping"])
+        if "crippled" in params:
+            np.testing.assert_array_equal(sim.actuator_mask, 1.0 - params["crippled"])
+    task.set_physics(env, {n: _encode(task, n, 1.0 if n != "crippled" else []) for n in task.parameter_names})
+    np.testing.assert_allclose(sim.model.body_mass, sim.nominal_body_mass)
+
+
+def test_ant_legs_scaled_in_opposite_directions(envs):
+    task, env = get_task("ant"), envs["ant"]
+    sim = unwrap_mujoco_env(env)
+    task.set_physics(env, {"mass": 0.5})
+    names = [sim.model.body(i).name for i in range(sim.model.nbody)]
+    ratio = dict(zip(names, sim.model.body_mass / np.where(sim.nominal_body_mass > 0, sim.nominal_body_mass, 1)))
+    for body in ("front_left_leg", "aux_1", "front_right_leg", "aux_2"):
+        assert ratio[body] == pytest.approx(0.5)
+    for body in ("back_leg", "aux_3", "right_back_leg", "aux_4"):
+        assert ratio[body] == pytest.approx(2.0)
+    assert ratio["torso"] == pytest.approx(1.0)
+    changed = sim.model.body_mass != sim.nominal_body_mass
+    assert int(changed.sum()) == 12  # 4 legs x 3 bodies, nothing else
+    task.set_physics(env, {"mass": 1.0})
+
+
+@pytest.mark.parametrize("name", ["halfcheetah", "ant", "slim_humanoid"])
+def test_physics_changes_dynamics(name, envs):
+    task, env = get_task(name), envs[name]
+    actions = torch.rand(10, task.action_dim) * 2 - 1
+
+    def run(params):
+        task.set_physics(env, params)
+        env.set_seed(3)
+        td = env.reset()
+        for a in actions:
+            td = env.step(td.set("action", a))["next"]
+        return td["observation"]
+
+    nominal = {n: 1.0 for n in task.parameter_names}
+    heavy = {n: 1.7 for n in task.parameter_names}
+    assert torch.equal(run(nominal), run(nominal))
+    assert not torch.allclose(run(nominal), run(heavy), atol=1e-4)
+    task.set_physics(env, nominal)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_torch_reward_equals_env_reward(name, envs):
+    task, env = get_task(name), envs[name]
+    rng = np.random.default_rng(0)
+    for i, regime in enumerate(REGIMES):
+        task.set_physics(env, _draw(task, regime, rng))
+        env.set_seed(i)
+        td = env.rollout(40)  # random actions
+        reward = task.reward(td["observation"], td["action"], td["next", "observation"])
+        assert reward.shape == (40,)
+        torch.testing.assert_close(reward, td["next", "reward"].squeeze(-1), rtol=1e-5, atol=1e-5)
+        assert not td["next", "terminated"].any()
+    # batched leading dims
+    obs, act, nxt = td["observation"], td["action"], td["next", "observation"]
+    batched = task.reward(obs.view(4, 10, -1), act.view(4, 10, -1), nxt.view(4, 10, -1))
+    torch.testing.assert_close(batched.reshape(-1), task.reward(obs, act, nxt))
+
+
+def test_cheetah_velocity_observation(envs):
+    env = envs["halfcheetah"]
+    sim = unwrap_mujoco_env(env)
+    td = env.reset()
+    assert td["observation"][0] == 0.0
+    x0 = sim.data.qpos[0]
+    td = env.step(td.set("action", torch.full((6,), 0.5)))
+    expected = (sim.data.qpos[0] - x0) / sim.dt
+    assert td["next", "observation"][0].item() == pytest.approx(expected, rel=1e-6)
+    torch.testing.assert_close(td["next", "observation"][1:], torch.as_tensor(
+        np.concatenate([sim.data.qpos[1:], sim.data.qvel]), dtype=torch.float32))
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_target_processing_round_trip(name):
+    task = get_task(name)
+    obs, nxt = torch.randn(2, 5, task.obs_dim), torch.randn(2, 5, task.obs_dim)
+    torch.testing.assert_close(task.obs_postproc(obs, task.targ_proc(obs, nxt)), nxt)
+    assert task.obs_preproc(obs).shape == (2, 5, task.proc_obs_dim)
+
+
+def test_cheetah_preproc_uses_sin_cos_of_root_angle():
+    task = get_task("halfcheetah")
+    obs = torch.arange(18, dtype=torch.float32)
+    pre = task.obs_preproc(obs)
+    torch.testing.assert_close(pre[:3], torch.tensor([1.0, np.sin(2.0), np.cos(2.0)], dtype=torch.float32))
+    torch.testing.assert_close(pre[3:], obs[3:])
+
+
+def test_crippled_actuators_have_no_effect(envs):
+    task, env = get_task("crippled_halfcheetah"), envs["crippled_halfcheetah"]
+    sim = unwrap_mujoco_env(env)
+    task.set_physics(env, {"crippled": mt.crippled_mask([4, 5])})
+    env.set_seed(0)
+    env.reset()
+    qpos, qvel = sim.data.qpos.copy(), sim.data.qvel.copy()
+    base = np.full(6, 0.3, dtype=np.float32)
+
+    def step_from_state(action):
+        sim.set_state(qpos, qvel)
+        return sim.step(action)
+
+    obs_a, rew_a, *_ = step_from_state(base)
+    changed_crippled = base.copy()
+    changed_crippled[[4, 5]] = [-1.0, 1.0]
+    obs_b, rew_b, *_ = step_from_state(changed_crippled)
+    np.testing.assert_array_equal(obs_a, obs_b)  # the crippled commands never reach the simulator
+    assert rew_a != rew_b  # ... but the control cost is charged on the commanded action
+    changed_working = base.copy()
+    changed_working[0] = -1.0
+    obs_c, *_ = step_from_state(changed_working)
+    assert not np.allclose(obs_a, obs_c)
+    task.set_physics(env, {"crippled": mt.crippled_mask([])})
+
+
+def test_crippled_mask_and_presets():
+    task = get_task("crippled_halfcheetah")
+    np.testing.assert_array_equal(mt.crippled_mask([4, 5]), [0, 0, 0, 0, 1, 1])
+    assert task.parameter_shape("crippled") == (6,)
+    for regime in REGIMES:
+        for corner in task.regime_corners(regime):
+            for value in corner["crippled"]:
+                assert mt.crippled_mask(value).sum() == len(value)
+    if hasattr(task, "encode_parameter"):  # the shared preset encoder agrees with ours
+        np.testing.assert_array_equal(task.encode_parameter("crippled", [4, 5]), mt.crippled_mask([4, 5]))
+    with pytest.raises(ValueError, match="0..5"):
+        mt.crippled_mask([6])
+
+
+def test_humanoid_action_rescaled_and_never_terminates(envs):
+    task, env = get_task("slim_humanoid"), envs["slim_humanoid"]
+    sim = unwrap_mujoco_env(env)
+    assert sim.dt == pytest.approx(task.dt)
+    env.set_seed(0)
+    td = env.reset()
+    action = torch.linspace(-1, 1, 17)
+    env.step(td.set("action", action))
+    np.testing.assert_allclose(sim.data.ctrl, HUMANOID_ACTION_SCALE * action.numpy(), rtol=1e-6)
+    td = env.rollout(120, break_when_any_done=False)  # falls over under random actions
+    assert not td["next", "done"].any()
+    fallen = td["next", "observation"][:, 0] < 1.0
+    reward = task.reward(td["observation"], td["action"], td["next", "observation"])
+    torch.testing.assert_close(reward, td["next", "reward"].squeeze(-1), rtol=1e-5, atol=1e-5)
+    assert fallen.any() and (~fallen).any()  # both branches of the alive bonus exercised
+
+
+@pytest.mark.parametrize("name", ["halfcheetah", "slim_humanoid"])
+def test_unstable_fires_on_blown_up_sim(name, envs):
+    task, env = get_task(name), envs[name]
+    sim = unwrap_mujoco_env(env)
+    env.set_seed(0)
+    td = env.reset()
+    env.step(td.set("action", torch.zeros(task.action_dim)))
+    assert not task.unstable(env)
+    sim.data.qvel[:] = 1e12  # MuJoCo warns (and auto-resets) during the next step
+    env.step(td.set("action", torch.zeros(task.action_dim)))
+    assert task.unstable(env)
+    env.reset()
+    env.step(td.set("action", torch.zeros(task.action_dim)))
+    assert not task.unstable(env)
+    sim.data.qpos[3] = np.nan  # non-finite state without a step
+    assert task.unstable(env)
+    env.reset()
+
+
+def test_bad_parameters_raise(envs):
+    task, env = get_task("halfcheetah"), envs["halfcheetah"]
+    with pytest.raises(ValueError, match="valid parameters: mass, damping"):
+        task.set_physics(env, {"length": 1.0})
+    with pytest.raises(ValueError, match="positive finite"):
+        task.set_physics(env, {"mass": -1.0})
+    with pytest.raises(ValueError, match="0/1 mask"):
+        get_task("crippled_halfcheetah").set_physics(envs["crippled_halfcheetah"], {"crippled": [4, 5]})
+    with pytest.raises(ValueError, match="not a MuJoCo environment"):
+        unwrap_mujoco_env(object())
+
+
+def _make_env():
+    import torchrl_cadm.envs as envs_pkg
+
+    make_env = getattr(envs_pkg, "make_env", None)
+    if make_env is None:
+        pytest.skip("make_env has not landed yet")
+    return make_env
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+@pytest.mark.parametrize("name", TASKS)
+def test_make_env_specs(name, regime):
+    from torchrl.envs.utils import check_env_specs
+
+    make_env = _make_env()
+    env = make_env(name, regime=regime, num_envs=1, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        check_env_specs(env)
+        td = env.rollout(5)
+    task = get_task(name)
+    reward = task.reward(td["observation"], td["action"], td["next", "observation"])
+    torch.testing.assert_close(reward, td["next", "reward"].squeeze(-1), rtol=1e-5, atol=1e-5)
+    for pname in task.parameter_names:
+        assert td["physics", pname].shape == (*td.batch_size, *task.parameter_shape(pname))
+    env.close()

@@ -17,6 +17,17 @@ import torch
 from torchrl_cadm.envs.presets import REGIMES, TASK_PRESETS
 
 
+# gymnasium ids of the paper's tasks (others: CamelCase of the name)
+_GYM_IDS = {
+    "cartpole": "CartPole",
+    "pendulum": "Pendulum",
+    "halfcheetah": "HalfCheetah",
+    "crippled_halfcheetah": "CrippledHalfCheetah",
+    "ant": "Ant",
+    "slim_humanoid": "SlimHumanoid",
+}
+
+
 class Task(abc.ABC):
     """A benchmark task with randomizable physics.
 
@@ -68,6 +79,43 @@ class Task(abc.ABC):
         """Shape of one parameter value (``()`` for scalars, ``(6,)`` for the crippled mask)."""
         return ()
 
+    def check_parameters(self, names) -> None:
+        """Raise a ``ValueError`` naming the valid parameters if any of ``names`` is not one of them."""
+        unknown = [n for n in names if n not in self.parameter_names]
+        if unknown:
+            raise ValueError(
+                f"unknown parameter(s) {unknown} for task {self.name!r}; "
+                f"valid parameters: {', '.join(self.parameter_names)}"
+            )
+
+    def encode_parameter(self, name: str, value) -> np.ndarray:
+        """Turn one preset entry into the parameter's float32 array of shape :meth:`parameter_shape`.
+
+        Scalar parameters are taken as they are. A vector-shaped parameter (the crippled mask) is given
+        in the presets as the list of its active indices and is encoded as a 0/1 mask.
+
+        Example:
+            >>> task.encode_parameter("crippled", [4, 5])   # doctest: +SKIP
+            array([0., 0., 0., 0., 1., 1.], dtype=float32)
+        """
+        shape = self.parameter_shape(name)
+        if shape == ():
+            return np.asarray(value, dtype=np.float32).reshape(())
+        mask = np.zeros(shape, dtype=np.float32)
+        mask[np.asarray(value, dtype=np.int64)] = 1.0
+        return mask
+
+    @property
+    def gym_id(self) -> str | None:
+        """Name of the gymnasium id ``torchrl_cadm/<gym_id>-v0`` (``None``: no gymnasium env, e.g. dm_control)."""
+        if self.name.startswith("dmc_"):
+            return None
+        return _GYM_IDS.get(self.name, "".join(part.capitalize() for part in self.name.split("_")))
+
+    def gym_env(self, base_env):
+        """The gymnasium env inside ``base_env`` (what :meth:`set_physics` changes), for the gymnasium wrapper."""
+        return base_env._env
+
     # ---------------------------------------------------------------- torch functions
     @abc.abstractmethod
     def reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
@@ -100,6 +148,7 @@ class Task(abc.ABC):
 
 
 def check_regime(regime: str) -> str:
+    """Return ``regime`` if it is one of :data:`REGIMES`, else raise a ``ValueError`` listing them."""
     if regime not in REGIMES:
         raise ValueError(f"unknown regime {regime!r}; valid regimes: {', '.join(REGIMES)}")
     return regime
@@ -108,13 +157,22 @@ def check_regime(regime: str) -> str:
 _TASKS: dict[str, type[Task]] = {}
 
 
+_REGISTER_HOOKS: list = []
+
+
 def register_task(cls: type[Task]) -> type[Task]:
-    """Class decorator adding a :class:`Task` subclass to the registry under ``cls.name``."""
+    """Class decorator adding a :class:`Task` subclass to the registry under ``cls.name``.
+
+    Callbacks in ``_REGISTER_HOOKS`` (the gymnasium registration) are called with the new class.
+    """
     _TASKS[cls.name] = cls
+    for hook in _REGISTER_HOOKS:
+        hook(cls)
     return cls
 
 
 def task_names() -> list[str]:
+    """Names of the registered tasks, sorted."""
     return sorted(_TASKS)
 
 

@@ -1,0 +1,89 @@
+"""``make_env``: the batched, randomized, history-keeping env every recipe collects from."""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+
+from torchrl_cadm.envs.base import Task, check_regime, get_task
+from torchrl_cadm.envs.guard import InstabilityGuard
+from torchrl_cadm.envs.history import TransitionHistory
+from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners
+
+
+def make_single_env(task: Task | str, regime="train", device="cpu") -> TransformedEnv:
+    """One randomized env: ``task.make_base_env()`` + :class:`RandomizePhysics` + :class:`InstabilityGuard`.
+
+    Args:
+        task: a :class:`Task` or its name.
+        regime: regime name or custom corners (see :func:`~torchrl_cadm.envs.randomize.regime_corners`).
+        device: torch device of the env.
+
+    Example:
+        >>> env = make_single_env("pendulum", "extreme")
+        >>> env.set_seed(0)
+        >>> sorted(env.reset()["physics"].keys())
+        ['length', 'mass']
+    """
+    task = get_task(task)
+    base = task.make_base_env(device)
+    transforms = Compose(RandomizePhysics(task, regime, base_env=base), InstabilityGuard(task, base_env=base))
+    return TransformedEnv(base, transforms)
+
+
+def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | None = 0,
+             device: str | torch.device = "cpu", history_length: int = 10, parallel: bool = False) -> TransformedEnv:
+    """Build the batched env of a task: ``num_envs`` randomized workers, history, step counting.
+
+    Layout: ``TransformedEnv(SerialEnv|ParallelEnv(num_envs, make_single_env), Compose(TransitionHistory,
+    StepCounter(max_steps=task.episode_length), InitTracker()))``. The per-worker part (randomization and
+    the instability guard) must sit next to each simulator; the history and step counting act on the
+    whole batch at once. Batch size is ``[num_envs]`` (also for one env).
+
+    Args:
+        task: task name (see :func:`~torchrl_cadm.envs.task_names`) or a :class:`Task`.
+        regime: ``"train"``, ``"moderate"``, ``"extreme"`` or a custom list of corners.
+        num_envs: number of envs in the batch (>= 1).
+        seed: seed passed to ``env.set_seed`` (workers get distinct derived seeds); ``None`` leaves it unseeded.
+        device: device of the env and its outputs.
+        history_length: K of :class:`TransitionHistory` (0 disables the history).
+        parallel: use a :class:`~torchrl.envs.ParallelEnv` (one process per env) instead of a
+            :class:`~torchrl.envs.SerialEnv`.
+
+    Raises:
+        ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``.
+
+    Example:
+        >>> env = make_env("cartpole", "train", num_envs=2, seed=0, history_length=5)
+        >>> td = env.rollout(3)
+        >>> td["next", "history", "observation_delta"].shape
+        torch.Size([2, 3, 5, 4])
+    """
+    task = get_task(task)
+    if isinstance(regime, str):
+        check_regime(regime)
+    else:
+        regime = regime_corners(task, regime)
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+    if isinstance(history_length, bool) or not isinstance(history_length, int) or history_length < 0:
+        raise ValueError(f"history_length must be an int >= 0, got {history_length!r}")
+    create = functools.partial(make_single_env, task.name if _is_registered(task) else task, regime, device)
+    batched_cls = ParallelEnv if parallel else SerialEnv
+    batched = batched_cls(num_envs, create, device=device)
+    transforms = []
+    if history_length > 0:
+        transforms.append(TransitionHistory(history_length, task.obs_dim, task.action_dim))
+    transforms += [StepCounter(max_steps=task.episode_length), InitTracker()]
+    env = TransformedEnv(batched, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _is_registered(task: Task) -> bool:
+    from torchrl_cadm.envs.base import _TASKS
+
+    return _TASKS.get(task.name) is type(task)

@@ -66,7 +66,7 @@ class TransitionHistory(Transform):
         if action.is_floating_point() or action.shape[len(batch):] == (self.action_dim,):
             return action.to(torch.float32).reshape(*batch, self.action_dim)
         # integer categories -> one-hot
-        index = action.reshape(*batch).long()
+        index = action.reshape(torch.Size(batch)).long()
         return torch.nn.functional.one_hot(index, self.action_dim).to(torch.float32)
 
     # ------------------------------------------------------------------ hooks

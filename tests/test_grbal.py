@@ -265,3 +265,22 @@ def test_bad_arguments_raise():
         GrBALDynamics(GainTask(), adapt_batch=16, history_length=10)
     with pytest.raises(ValueError, match="segments"):
         GrBALLoss(make_model())(TensorDict({}, [4]))
+
+
+def test_plans_in_a_real_env_with_the_package_planner():
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_cadm.envs import get_task, make_env
+    from torchrl_cadm.planners import DynamicsModelEnv, RandomShootingPlanner
+
+    task = get_task("pendulum")
+    env = make_env(task, num_envs=2, seed=0, history_length=4)
+    torch.manual_seed(0)
+    model = GrBALDynamics(task, hidden=(16, 16), adapt_batch=4, inner_lr=0.1)
+    planner = RandomShootingPlanner(DynamicsModelEnv(model, task), planning_horizon=3, num_candidates=16, seed=0)
+    td = env.rollout(6, TensorDictSequential(GrBALHistoryPacker(model), planner))
+    assert td["action"].shape == (2, 6, 1) and td["action"].abs().max() <= 2.0
+    adapted = model._state_cache[2]  # the planner's last state: adapted on each env's 4 real transitions
+    assert adapted[0].shape[0] == 2 and (adapted[0] - model.weights[0]).abs().amax((1, 2)).min() > 0
+    expected = model.adapt_from_context(GrBALHistoryPacker(model)(td[:, -1].clone())["context"])
+    torch.testing.assert_close(adapted[0], expected[0])

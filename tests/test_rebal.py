@@ -168,3 +168,23 @@ def test_forward_primer_and_bad_arguments(trained):
         model.init_rollout_state(torch.zeros(1, 2, 1, 1, 5), (1, 2, 3, 1))
     with pytest.raises(ValueError, match="segments"):
         ReBALLoss(model)(td)
+
+
+def test_tracker_in_a_real_env_rollout_with_the_package_planner():
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_cadm.envs import get_task, make_env
+    from torchrl_cadm.planners import DynamicsModelEnv, RandomShootingPlanner
+
+    task = get_task("pendulum")
+    torch.manual_seed(0)
+    model = ReBALDynamics(task, hidden_size=8)
+    tracker = ReBALStateTracker(model)
+    env = make_env(task, num_envs=2, seed=0, history_length=2).append_transform(tracker.make_tensordict_primer())
+    planner = RandomShootingPlanner(DynamicsModelEnv(model, task), planning_horizon=3, num_candidates=16, seed=0)
+    td = env.rollout(5, TensorDictSequential(tracker, planner))
+    with torch.no_grad():
+        _, (h, c) = model.sequence_output(td["observation"][:, :4], td["action"][:, :4])
+    torch.testing.assert_close(td["rebal", "h"][:, 4], h, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(td["context"][:, 4], torch.cat([h, c], -1), rtol=1e-5, atol=1e-6)
+    assert td["rebal", "h"][:, 0].abs().max() == 0

@@ -254,4 +254,4 @@ class ReBALStateTracker(KeyedModule):
 
         spec = Unbounded(shape=(self.model.hidden_size,))
         keys = [self.model.key("hidden"), self.model.key("cell")]
-        return TensorDictPrimer(Composite({key: spec.clone() for key in keys}), default_value=0.0)
+        return TensorDictPrimer(Composite({key: spec.clone() for key in keys}), default_value=0.0, expand_specs=True)

@@ -90,15 +90,19 @@ class MujocoTask(Task):
                 f"unknown parameter(s) {sorted(unknown)} for task {self.name!r}; "
                 f"valid parameters: {', '.join(self.parameter_names)}"
             )
-        self._apply(G.unwrap_mujoco_env(base_env), params)
+        self._apply(self._sim(base_env), params)
 
     def get_physics(self, base_env) -> dict[str, np.ndarray]:
-        return self._read(G.unwrap_mujoco_env(base_env))
+        return self._read(self._sim(base_env))
 
     def unstable(self, base_env) -> bool:
         """True if MuJoCo warned during the last step or the state is not finite."""
-        env = G.unwrap_mujoco_env(base_env)
+        env = self._sim(base_env)
         return bool(env.last_step_warned or not env.state_is_finite())
+
+    def _sim(self, base_env):
+        """The simulator object holding ``model``, ``data`` and the nominal physics."""
+        return G.unwrap_mujoco_env(base_env)
 
     def _apply(self, env, params) -> None:  # pragma: no cover - abstract
         raise NotImplementedError

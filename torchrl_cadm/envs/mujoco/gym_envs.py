@@ -27,12 +27,14 @@ Example:
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 from gymnasium import utils
 from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
 from gymnasium.spaces import Box
+from torchrl.envs import EnvBase, TransformedEnv
 
 HALFCHEETAH_CTRL_COST = 0.1
 ANT_CTRL_COST = 0.005
@@ -54,11 +56,14 @@ def unwrap_mujoco_env(env):
         >>> unwrap_mujoco_env(CaDMAntEnv()).model.nu
         8
     """
-    while hasattr(env, "base_env"):  # TorchRL TransformedEnv
+    # isinstance / __dict__ look-ups only: hasattr on a TorchRL env falls through to EnvBase.__getattr__,
+    # which costs ~0.7 ms (it lists dir(self)) and this runs at every step (instability check).
+    while isinstance(env, TransformedEnv):
         env = env.base_env
-    if hasattr(env, "_env"):  # TorchRL GymWrapper
-        env = env._env
-    env = getattr(env, "unwrapped", env)
+    if isinstance(env, EnvBase):  # TorchRL GymWrapper keeps the gymnasium env in _env
+        env = env.__dict__.get("_env", env)
+    if isinstance(env, gymnasium.Env):
+        env = env.unwrapped
     if not hasattr(env, "model") or not hasattr(env, "data"):
         raise ValueError(f"{type(env).__name__} is not a MuJoCo environment (no model/data)")
     return env

@@ -1,0 +1,165 @@
+"""Steps per second of each task: the full ``make_env`` stack against the bare simulators, in one run.
+
+For every task four variants step the same precomputed random actions (resetting at the end of each
+episode), interleaved over ``--repeats`` rounds so that machine noise hits them alike; each variant's
+median wall time is reported:
+
+* ``bare``       -- the bare gymnasium env (``task.make_gym_env()``; dm_control: the suite env) in a Python loop;
+* ``torchrl``    -- the bare TorchRL env (``task.make_base_env()``, i.e. ``GymWrapper`` / ``DMControlEnv``);
+* ``single``     -- ``make_single_env``: + ``RandomizePhysics`` + ``InstabilityGuard``;
+* ``make_env``   -- ``make_env(num_envs=1)``: + ``SerialEnv`` + ``TransitionHistory(10)`` + ``StepCounter``
+  + ``InitTracker``.
+
+TorchRL envs are stepped with ``step_and_maybe_reset`` (the collectors' path). One JSON line per task is
+printed (``task``, ``steps_per_s``, ``bare_steps_per_s``, ``overhead`` = time ratio - 1, plus the
+intermediate variants) and everything is written to ``benchmarks/results/env_speed.json`` with run metadata.
+
+Usage:
+    python benchmarks/env_speed.py [--steps 2000] [--repeats 3] [--tasks halfcheetah ant ...] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import os
+import pstats
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _meta import run_metadata  # noqa: E402
+
+from torchrl_cadm.envs import get_task, make_env, make_single_env  # noqa: E402
+
+DEFAULT_TASKS = ["halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid", "dmc_cheetah_run", "dmc_walker_walk"]
+
+
+def _bare_runner(task, actions: np.ndarray, episode: int):
+    """A closure stepping the bare simulator through ``actions``."""
+    if task.name.startswith("dmc_"):
+        from dm_control import suite
+
+        env = suite.load(task.domain, task.task, task_kwargs={"random": 0})
+
+        def run():
+            env.reset()
+            for i, a in enumerate(actions):
+                if env.step(a).last():
+                    env.reset()
+
+        return run
+    env = task.make_gym_env()
+    env.reset(seed=0)
+
+    def run():
+        env.reset()
+        for i, a in enumerate(actions):
+            env.step(a)
+            if (i + 1) % episode == 0:
+                env.reset()
+
+    return run
+
+
+def _torchrl_runner(env, actions: torch.Tensor):
+    env.set_seed(0)
+
+    def run():
+        td = env.reset()
+        for a in actions:
+            td.set("action", a.expand(env.action_spec.shape))
+            _, td = env.step_and_maybe_reset(td)
+
+    return run
+
+
+def _time(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def bench_task(name: str, steps: int, repeats: int, profile: bool) -> dict:
+    task = get_task(name)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1.0, 1.0, size=(steps, task.action_dim)).astype(np.float32)
+    t_actions = torch.as_tensor(actions)
+    episode = task.episode_length
+    runners = {
+        "bare": _bare_runner(task, actions, episode),
+        "torchrl": _torchrl_runner(task.make_base_env(), t_actions),
+        "single": _torchrl_runner(make_single_env(task, "train"), t_actions),
+        "make_env": _torchrl_runner(make_env(task, "train", num_envs=1, seed=0), t_actions),
+    }
+    for run in runners.values():  # warm-up
+        _time(run)
+    times = {k: [] for k in runners}
+    for _ in range(repeats):
+        for key, run in runners.items():
+            times[key].append(_time(run))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    out = {
+        "task": name,
+        "steps_per_s": round(steps / med["make_env"], 1),
+        "bare_steps_per_s": round(steps / med["bare"], 1),
+        "overhead": round(med["make_env"] / med["bare"] - 1.0, 3),
+        "torchrl_bare_steps_per_s": round(steps / med["torchrl"], 1),
+        "overhead_vs_torchrl_bare": round(med["make_env"] / med["torchrl"] - 1.0, 3),
+        "single_env_steps_per_s": round(steps / med["single"], 1),
+        "us_per_step": {k: round(1e6 * v / steps, 1) for k, v in med.items()},
+        "steps": steps,
+        "repeats": repeats,
+    }
+    if profile:
+        out["profile_make_env"] = _profile(runners["make_env"])
+    return out
+
+
+def _profile(run, top: int = 15) -> list[str]:
+    prof = cProfile.Profile()
+    prof.enable()
+    run()
+    prof.disable()
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(top)
+    lines = [ln.strip() for ln in buf.getvalue().splitlines() if ln.strip()]
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("ncalls"))
+    return lines[start : start + top + 1]
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
+    parser.add_argument("--profile", action="store_true", help="add a cProfile top list of the make_env loop")
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "env_speed.json"))
+    args = parser.parse_args(argv)
+    for name in args.tasks:
+        get_task(name)  # unknown names fail before any timing
+    start = time.time()
+    torch.set_num_threads(1)
+    results = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name in args.tasks:
+            row = bench_task(name, args.steps, args.repeats, args.profile)
+            print(json.dumps({k: v for k, v in row.items() if k != "profile_make_env"}), flush=True)
+            results.append(row)
+    meta = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"meta": meta, "results": results}, indent=1) + "\n")
+    return results
+
+
+if __name__ == "__main__":
+    main()

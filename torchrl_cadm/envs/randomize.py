@@ -112,6 +112,7 @@ class RandomizePhysics(Transform):
         super().__init__(in_keys=[], out_keys=keys)
         self._base_env = base_env
         self._values: dict[str, torch.Tensor] | None = None
+        self._expanded = None
 
     @property
     def simulator(self):
@@ -128,6 +129,7 @@ class RandomizePhysics(Transform):
         params = sample_parameters(self.task, self.corners, self.task.np_random(sim))
         self.task.set_physics(sim, params)
         self._values = {name: torch.as_tensor(value) for name, value in params.items()}
+        self._expanded = None
         return self._values
 
     def _reset_env_preprocess(self, tensordict):
@@ -137,9 +139,17 @@ class RandomizePhysics(Transform):
     def _write(self, td: TensorDictBase) -> TensorDictBase:
         if self._values is None:
             raise RuntimeError("RandomizePhysics: step called before the first reset")
-        batch = td.batch_size
-        for name, value in self._values.items():
-            td.set((self.physics_key, name), value.to(td.device).expand(torch.Size([*batch, *value.shape])).clone())
+        cache_key = (td.batch_size, td.device)
+        if self._expanded is None or self._expanded[0] != cache_key:
+            batch = td.batch_size
+            values = {
+                name: value.to(td.device).expand(torch.Size([*batch, *value.shape])).contiguous()
+                for name, value in self._values.items()
+            }
+            self._expanded = (cache_key, values)
+        for name, value in self._expanded[1].items():
+            # the same (never modified) tensor for the whole episode: stacking/storage copies it
+            td.set((self.physics_key, name), value)
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

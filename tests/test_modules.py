@@ -56,8 +56,13 @@ TASK = ToyTask()
 
 
 @pytest.fixture(autouse=True)
-def _seed():
+def _seed_and_one_thread():
+    """Seeded, and one thread: these small nets are ~20x faster single-threaded on the shared 2-core box."""
     torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def member_mlp(mlp: EnsembleMLP, e: int) -> nn.Sequential:
@@ -340,3 +345,43 @@ def test_default_weight_decays_follow_the_reference():
     assert enc.net.weight_decays == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
     assert [layer.out_features for layer in enc.net.layers] == [256, 128, 64, 10]
     assert enc.net.layers[0].in_features == 10 * (4 + 2)
+
+
+def test_discrete_task_keeps_one_hot_actions_unnormalized():
+    class DiscreteToy(ToyTask):
+        discrete = True
+
+    model = CaDMWorldModel(DiscreteToy(), hidden=(8,))
+    act = torch.nn.functional.one_hot(torch.randint(0, 2, (50,)), 2).float()
+    model.fit_normalizers(torch.randn(50, 4), act, torch.randn(50, 4))
+    assert torch.equal(model.action_normalizer.normalize(act), act)
+
+
+def _gain_data(n, gen):
+    """s' depends on an unobserved gain g, given to the model as a 1-d context."""
+    obs, act = torch.randn(n, 4, generator=gen), torch.randn(n, 2, generator=gen)
+    gain = torch.rand(n, 1, generator=gen) * 1.5 + 0.5
+    nxt = obs + 0.3 * gain * torch.cat([act, act], -1)
+    nxt[:, :1] = gain * act[:, :1]
+    return obs, act, gain, nxt
+
+
+def test_context_model_learns_a_hidden_gain_that_vanilla_cannot():
+    gen = torch.Generator().manual_seed(1)
+    train, test = _gain_data(256, gen), _gain_data(256, gen)
+    errors = {}
+    for context_dim in (0, 1):
+        model = CaDMWorldModel(TASK, context_dim=context_dim, hidden=(32, 32), weight_decays=None)
+        obs, act, gain, nxt = (x[None] for x in train)
+        model.fit_normalizers(obs, act, nxt)
+        opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+        for _ in range(150):
+            opt.zero_grad()
+            mean, _ = model.normalized_output(obs, act, gain)
+            (mean - model.normalized_target(obs, nxt)).pow(2).mean().backward()
+            opt.step()
+        t_obs, t_act, t_gain, t_nxt = (x[None] for x in test)
+        with torch.no_grad():
+            mean, _ = model.normalized_output(t_obs, t_act, t_gain)
+            errors[context_dim] = (mean - model.normalized_target(t_obs, t_nxt)).pow(2).mean().item()
+    assert errors[1] < 0.03 and errors[1] < errors[0] / 3, errors

@@ -260,7 +260,8 @@ class GrBALDynamics(KeyedModule):
             for _ in range(steps):
                 loss = self.task_losses(params, obs, action, next_obs, mask).sum()
                 grads = torch.autograd.grad(loss, params, create_graph=create_graph)
-                params = [p - step.view(-1, *([1] * (p.dim() - 1))) * g for p, g in zip(params, grads)]
+                params = [torch.addcmul(p, step.view(-1, *([1] * (p.dim() - 1))), g, value=-1.0)
+                          for p, g in zip(params, grads)]
         return params
 
     @torch.no_grad()
@@ -343,9 +344,11 @@ class GrBALDynamics(KeyedModule):
         ctx = self._env_contexts(context)
         if len(batch_shape) > 1 and ctx.shape[0] != batch_shape[1]:
             raise ValueError(f"context has {ctx.shape[0]} envs, rows have {batch_shape[1]}")
-        versions = tuple(p._version for p in self.parameters()) + tuple(b._version for b in self.buffers())
+        # the weights' storage and in-place version numbers change with every optimizer step, load or move
+        versions = tuple((t.data_ptr(), t._version) for t in (*self.parameters(), *self.buffers()))
         cache = self._state_cache
-        if cache is not None and cache[0] == versions and cache[1].shape == ctx.shape and torch.equal(cache[1], ctx):
+        if (cache is not None and cache[0] == versions and cache[1].shape == ctx.shape
+                and cache[1].device == ctx.device and torch.equal(cache[1], ctx)):
             return cache[2]
         state = self.adapt_from_context(ctx)
         self._state_cache = (versions, ctx.clone(), state)

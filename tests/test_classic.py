@@ -39,14 +39,19 @@ def test_physics_round_trip(name):
     assert {n: float(v) for n, v in got.items()} == {n: float(v) for n, v in params.items()}
 
 
-@pytest.mark.parametrize("force,length", [(5.0, 0.4), (18.0, 0.85), (2.0, 0.15)])
-def test_cartpole_dynamics_use_force_and_length(force, length):
-    task = get_task("cartpole")
+def _simulator(name, params):
+    """The gymnasium env of a reset base env of ``name`` with ``params`` applied."""
+    task = get_task(name)
     base = task.make_base_env()
     base.set_seed(0)
     base.reset()
-    task.set_physics(base, {"force": force, "length": length})
-    sim = base._env.unwrapped
+    task.set_physics(base, params)
+    return base._env.unwrapped
+
+
+@pytest.mark.parametrize("force,length", [(5.0, 0.4), (18.0, 0.85), (2.0, 0.15)])
+def test_cartpole_dynamics_use_force_and_length(force, length):
+    sim = _simulator("cartpole", {"force": force, "length": length})
     sim.state = np.zeros(4)
     obs = sim.step(1)[0]
     # from rest, pushed right: Barto-Sutton-Anderson equations with pole half-length `length`
@@ -60,12 +65,7 @@ def test_cartpole_dynamics_use_force_and_length(force, length):
 
 @pytest.mark.parametrize("mass,length", [(0.2, 1.8), (1.25, 0.75), (1.8, 0.2)])
 def test_pendulum_dynamics_match_the_reference(mass, length):
-    task = get_task("pendulum")
-    base = task.make_base_env()
-    base.set_seed(0)
-    base.reset()
-    task.set_physics(base, {"mass": mass, "length": length})
-    sim = base._env.unwrapped
+    sim = _simulator("pendulum", {"mass": mass, "length": length})
     th, thdot, a = 0.7, -0.3, 0.4
     sim.state = np.array([th, thdot])
     obs, reward, *_ = sim.step(np.array([a], dtype=np.float32))

@@ -91,9 +91,19 @@ def test_env_draws_every_value_from_the_regime_and_is_constant_in_an_episode():
     corners = task.regime_corners("moderate")
     assert forces == {float(v) for c in corners for v in c["force"]}
     assert lengths == {float(np.float32(v)) for c in corners for v in c["length"]}
-    td = env.rollout(5, break_when_any_done=False)
-    assert (td["physics", "force"] == td["physics", "force"][:, :1]).all()
+    # many short episodes with partial resets: constant inside each episode, redrawn only at its env's resets
+    td = env.rollout(150, break_when_any_done=False)
     assert (td["next", "physics", "force"] == td["physics", "force"]).all()
+    changes = 0
+    for b in range(2):
+        episode = td["is_init"][b].squeeze(-1).long().cumsum(0)
+        assert episode[-1] >= 3
+        force = td["physics", "force"][b]
+        for e in episode.unique():
+            assert (force[episode == e] == force[episode == e][0]).all()
+        changes += int((force[1:] != force[:-1]).sum())
+        assert ((force[1:] != force[:-1]) <= td["is_init"][b, 1:].squeeze(-1)).all()
+    assert changes > 0
 
 
 def test_same_seed_same_sequence_and_workers_differ():
@@ -241,3 +251,15 @@ def test_guard_is_silent_on_normal_steps():
         warnings.simplefilter("error", RuntimeWarning)
         td = env.rollout(20)
     assert td.batch_size == (2, 20) and not td["next", "truncated"].any()
+
+
+@pytest.mark.parametrize("name", [n for n in task_names() if not n.startswith("dmc_")])
+def test_planner_reward_equals_env_reward_through_make_env(name):
+    """On random transitions collected by make_env (randomized physics, guard, history), reward/done match."""
+    task = get_task(name)
+    env = make_env(name, "train", num_envs=2, seed=1, history_length=1)
+    torch.manual_seed(1)
+    td = env.rollout(25, break_when_any_done=False)
+    reward = task.reward(td["observation"], td["action"], td["next", "observation"])
+    torch.testing.assert_close(reward, td["next", "reward"].squeeze(-1), rtol=1e-4, atol=1e-4)
+    assert torch.equal(task.done(td["next", "observation"]), td["next", "terminated"].squeeze(-1))

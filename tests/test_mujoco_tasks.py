@@ -228,8 +228,7 @@ def test_unstable_fires_on_blown_up_sim(name, envs):
     sim.data.qvel[:] = 1e12  # MuJoCo warns (and auto-resets) during the next step
     env.step(td.set("action", torch.zeros(task.action_dim)))
     assert task.unstable(env)
-    env.reset()
-    env.step(td.set("action", torch.zeros(task.action_dim)))
+    env.step(td.set("action", torch.zeros(task.action_dim)))  # warnings are per step, no reset needed
     assert not task.unstable(env)
     sim.data.qpos[3] = np.nan  # non-finite state without a step
     assert task.unstable(env)
@@ -274,3 +273,15 @@ def test_make_env_specs(name, regime):
     for pname in task.parameter_names:
         assert td["physics", pname].shape == (*td.batch_size, *task.parameter_shape(pname))
     env.close()
+
+
+def test_unwrap_through_wrappers(envs):
+    import gymnasium
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    env = envs["ant"]
+    sim = unwrap_mujoco_env(env)
+    assert unwrap_mujoco_env(TransformedEnv(env, StepCounter())) is sim
+    wrapped = gymnasium.wrappers.TimeLimit(get_task("ant").make_gym_env(), 5)
+    assert unwrap_mujoco_env(wrapped) is wrapped.unwrapped
+    assert get_task("ant").get_physics(wrapped)["mass"] == pytest.approx(1.0)

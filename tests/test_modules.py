@@ -110,9 +110,27 @@ def test_split_input_first_layer_equals_concatenated_input():
     obs, act = torch.randn(3, 2, 6, 7, 5), torch.randn(3, 2, 6, 7, 2)
     ctx = torch.randn(3, 2, 1, 1, 3)  # fixed per env: broadcast over candidates and steps
     full = torch.cat([obs, act, ctx.expand(3, 2, 6, 7, 3)], dim=-1)
-    torch.testing.assert_close(split(obs, act, ctx), whole(full), rtol=1e-5, atol=1e-5)
+    obs.requires_grad_(True)
+    ctx.requires_grad_(True)
+    out = split(obs, act, ctx)
+    torch.testing.assert_close(out, whole(full), rtol=1e-5, atol=1e-5)
     # a context with fewer dims has its batch dims read as a prefix
-    torch.testing.assert_close(split(obs, act, ctx[:, :, 0]), whole(full), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(split(obs, act, ctx[:, :, 0]), out, rtol=1e-5, atol=1e-5)
+    # gradients: weights, and the broadcast context gets the sum over the rows it was broadcast to
+    full = torch.cat([obs, act, ctx.expand(3, 2, 6, 7, 3)], dim=-1)
+    out.square().sum().backward()
+    grads = [p.grad.clone() for p in split.parameters()]
+    g_obs, g_ctx = obs.grad.clone(), ctx.grad.clone()
+    obs.grad = ctx.grad = None
+    whole(full).square().sum().backward()
+    for g, p in zip(grads, whole.parameters()):
+        torch.testing.assert_close(g, p.grad, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(g_obs, obs.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(g_ctx, ctx.grad, rtol=1e-4, atol=1e-4)
+    # parts whose shapes cannot be merged (no part has the full shape) still broadcast correctly
+    a, b = torch.randn(3, 4, 1, 5), torch.randn(3, 1, 6, 2)
+    ref = whole(torch.cat([a.expand(3, 4, 6, 5), b.expand(3, 4, 6, 2), torch.zeros(3, 4, 6, 3)], -1))
+    torch.testing.assert_close(split(a, b, torch.zeros(3, 1, 1, 3)), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_init_truncated_normal_and_zero_bias():

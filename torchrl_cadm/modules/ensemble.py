@@ -126,17 +126,32 @@ class EnsembleLinear(nn.Module):
         if len(inputs) == 1:
             self._check(inputs[0], self.in_features)
             return self._part(inputs[0], self.weight, self.bias)
+        # consecutive parts of the same shape are concatenated and share one matmul (their weight rows are adjacent)
         ndim = max(x.dim() for x in inputs)
-        out = None
+        groups: list[tuple[list[torch.Tensor], int, int]] = []
         start = 0
         for x, size in zip(inputs, self.in_sizes):
             if size == 0:
                 continue
             self._check(x, size)
-            term = self._part(_pad_batch_dims(x, ndim), self.weight[:, start : start + size], None)
-            out = term if out is None else out + term
+            x = _pad_batch_dims(x, ndim)
+            if groups and groups[-1][0][0].shape[:-1] == x.shape[:-1]:
+                groups[-1] = (groups[-1][0] + [x], groups[-1][1], start + size)
+            else:
+                groups.append(([x], start, start + size))
             start += size
-        return out + self.bias.reshape(self.ensemble_size, *([1] * (ndim - 2)), self.out_features)
+        parts = [(torch.cat(xs, -1) if len(xs) > 1 else xs[0], self.weight[:, a:b]) for xs, a, b in groups]
+        batch = torch.broadcast_shapes(*(x.shape[1:-1] for x, _ in parts))
+        # the full-size part first (bias fused), then the smaller ones added in place (no full-size temporaries)
+        main = next((i for i, (x, _) in enumerate(parts) if x.shape[1:-1] == batch), None)
+        if main is None:
+            out = sum(self._part(x, w, None) for x, w in parts)
+            return out + self.bias.reshape(self.ensemble_size, *([1] * (ndim - 2)), self.out_features)
+        out = self._part(*parts[main], self.bias)
+        for i, (x, w) in enumerate(parts):
+            if i != main:
+                out.add_(self._part(x, w, None))
+        return out
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_sizes}, out_features={self.out_features}, ensemble_size={self.ensemble_size}"

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_cadm.envs import get_task, task_names
+from torchrl_cadm.envs import get_task, make_env, task_names
 from torchrl_cadm.envs import dmc
 from torchrl_cadm.envs.presets import REGIMES
 
@@ -144,19 +144,10 @@ def test_from_pixels_rejected():
         dmc.FlatDMControlEnv("cheetah", "run", from_pixels=True)
 
 
-def _make_env():
-    import torchrl_cadm.envs as envs_pkg
-
-    make_env = getattr(envs_pkg, "make_env", None)
-    if make_env is None:
-        pytest.skip("make_env has not landed yet")
-    return make_env
-
-
 @pytest.mark.parametrize("regime", REGIMES)
 @pytest.mark.parametrize("name", TASKS)
 def test_make_env_specs(name, regime):
-    env = _make_env()(name, regime=regime, num_envs=1, seed=0)
+    env = make_env(name, regime=regime, num_envs=1, seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         check_env_specs(env)
@@ -166,7 +157,7 @@ def test_make_env_specs(name, regime):
 @pytest.mark.parametrize("name", TASKS)
 def test_make_env_randomizes(name):
     task = get_task(name)
-    env = _make_env()(name, regime="train", num_envs=2, seed=3)
+    env = make_env(name, regime="train", num_envs=2, seed=3)
     allowed = {p: set(task.regime_corners("train")[0][p]) for p in task.parameter_names}
     seen = {p: set() for p in task.parameter_names}
     for _ in range(6):

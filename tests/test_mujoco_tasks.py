@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_cadm.envs import get_task, task_names
+from torchrl_cadm.envs import get_task, make_env, task_names
 from torchrl_cadm.envs import mujoco_tasks as mt
 from torchrl_cadm.envs.mujoco.gym_envs import HUMANOID_ACTION_SCALE, unwrap_mujoco_env
 from torchrl_cadm.envs.presets import REGIMES
@@ -247,21 +247,11 @@ def test_bad_parameters_raise(envs):
         unwrap_mujoco_env(object())
 
 
-def _make_env():
-    import torchrl_cadm.envs as envs_pkg
-
-    make_env = getattr(envs_pkg, "make_env", None)
-    if make_env is None:
-        pytest.skip("make_env has not landed yet")
-    return make_env
-
-
 @pytest.mark.parametrize("regime", REGIMES)
 @pytest.mark.parametrize("name", TASKS)
 def test_make_env_specs(name, regime):
     from torchrl.envs.utils import check_env_specs
 
-    make_env = _make_env()
     env = make_env(name, regime=regime, num_envs=1, seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

@@ -88,7 +88,38 @@ class _CaDMMujocoMixin:
         return bool(np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all())
 
 
-class CaDMHalfCheetahEnv(_CaDMMujocoMixin, HalfCheetahEnv):
+class _ForwardVelocityMixin(_CaDMMujocoMixin):
+    """Observation ``[x-velocity over the last step, qpos[skipped_qpos:], qvel]``, the velocity 0 at reset."""
+
+    obs_dim: int
+    skipped_qpos: int
+
+    def __init__(self, **kwargs):
+        self._x_velocity = 0.0
+        super().__init__(**kwargs)
+        utils.EzPickle.__init__(self, **kwargs)
+        self._cadm_setup(self.obs_dim)
+
+    def _x_position(self) -> float:
+        raise NotImplementedError
+
+    def _get_obs(self):
+        qpos = self.data.qpos[self.skipped_qpos :]
+        return np.concatenate(([self._x_velocity], qpos, self.data.qvel)).astype(np.float32)
+
+    def reset_model(self):
+        self._x_velocity = 0.0
+        return super().reset_model()
+
+    def _advance(self, ctrl: np.ndarray) -> float:
+        """Simulate one env step with ``ctrl``; return (and store for the observation) the x-velocity."""
+        x_before = self._x_position()
+        self._simulate(ctrl)
+        self._x_velocity = (self._x_position() - x_before) / self.dt
+        return self._x_velocity
+
+
+class CaDMHalfCheetahEnv(_ForwardVelocityMixin, HalfCheetahEnv):
     """HalfCheetah with the PETS observation and reward, and an actuator mask for crippling.
 
     Args:
@@ -100,33 +131,24 @@ class CaDMHalfCheetahEnv(_CaDMMujocoMixin, HalfCheetahEnv):
     """
 
     obs_dim = 18
+    skipped_qpos = 1
 
     def __init__(self, **kwargs):
-        self._x_velocity = 0.0
         super().__init__(**kwargs)
-        utils.EzPickle.__init__(self, **kwargs)
-        self._cadm_setup(self.obs_dim)
         self.actuator_mask = np.ones(self.model.nu)
 
-    def _get_obs(self):
-        return np.concatenate(([self._x_velocity], self.data.qpos[1:], self.data.qvel)).astype(np.float32)
-
-    def reset_model(self):
-        self._x_velocity = 0.0
-        return super().reset_model()
+    def _x_position(self) -> float:
+        return float(self.data.qpos[0])
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
-        x_before = self.data.qpos[0]
-        self._simulate(action * self.actuator_mask)
-        self._x_velocity = (self.data.qpos[0] - x_before) / self.dt
+        x_velocity = self._advance(action * self.actuator_mask)
         ctrl_cost = HALFCHEETAH_CTRL_COST * float(np.sum(np.square(action)))
-        reward = self._x_velocity - ctrl_cost
-        info = {"x_velocity": self._x_velocity, "reward_ctrl": -ctrl_cost}
-        return self._get_obs(), reward, False, False, info
+        info = {"x_velocity": x_velocity, "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), x_velocity - ctrl_cost, False, False, info
 
 
-class CaDMAntEnv(_CaDMMujocoMixin, AntEnv):
+class CaDMAntEnv(_ForwardVelocityMixin, AntEnv):
     """Ant with the CaDM observation (torso x-velocity first) and reward, no termination.
 
     Args:
@@ -134,29 +156,17 @@ class CaDMAntEnv(_CaDMMujocoMixin, AntEnv):
     """
 
     obs_dim = 28
+    skipped_qpos = 2
 
-    def __init__(self, **kwargs):
-        self._x_velocity = 0.0
-        super().__init__(**kwargs)
-        utils.EzPickle.__init__(self, **kwargs)
-        self._cadm_setup(self.obs_dim)
-
-    def _get_obs(self):
-        return np.concatenate(([self._x_velocity], self.data.qpos[2:], self.data.qvel)).astype(np.float32)
-
-    def reset_model(self):
-        self._x_velocity = 0.0
-        return super().reset_model()
+    def _x_position(self) -> float:
+        return float(self.get_body_com("torso")[0])
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
-        x_before = self.get_body_com("torso")[0]
-        self._simulate(action)
-        self._x_velocity = (self.get_body_com("torso")[0] - x_before) / self.dt
+        x_velocity = self._advance(action)
         ctrl_cost = ANT_CTRL_COST * float(np.sum(np.square(action)))
-        reward = self._x_velocity - ctrl_cost + ANT_ALIVE_BONUS
-        info = {"x_velocity": self._x_velocity, "reward_ctrl": -ctrl_cost}
-        return self._get_obs(), reward, False, False, info
+        info = {"x_velocity": x_velocity, "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), x_velocity - ctrl_cost + ANT_ALIVE_BONUS, False, False, info
 
 
 class CaDMSlimHumanoidEnv(_CaDMMujocoMixin, HumanoidEnv):

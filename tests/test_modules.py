@@ -241,6 +241,11 @@ def test_encoder_shares_model_action_normalizer():
     enc.fit_normalizers(*_history(batch=(40,)))  # must not refit the shared action normalizer
     torch.testing.assert_close(enc.action_normalizer.mean, act.mean(0))
     assert enc.delta_normalizer.identity  # raw deltas by default, as the original
+    late = StackedHistoryEncoder(TASK.obs_dim, TASK.action_dim, 5)
+    late.share_action_normalizer(model.action_normalizer)
+    late.fit_normalizers(*_history(batch=(40,)))
+    assert late.action_normalizer is model.action_normalizer
+    torch.testing.assert_close(late.action_normalizer.mean, act.mean(0))
 
 
 # ---------------------------------------------------------------------------------------------- dynamics

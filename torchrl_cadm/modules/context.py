@@ -54,6 +54,14 @@ class _HistoryEncoderBase(KeyedModule):
     def _key_lists(self):
         return [self._keys["observation_delta"], self._keys["action"]], [self._keys["context"]]
 
+    def share_action_normalizer(self, normalizer: Normalizer) -> None:
+        """Normalize history actions with ``normalizer`` (e.g. the world model's ``action_normalizer``, fitted by
+        the world model, identity for one-hot actions) instead of the encoder's own statistics."""
+        if normalizer.dim != self.action_dim:
+            raise ValueError(f"normalizer has dim {normalizer.dim}, expected {self.action_dim}")
+        self.action_normalizer = normalizer
+        self._owns_action_normalizer = False
+
     @torch.no_grad()
     def fit_normalizers(self, delta: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Fit the delta normalizer (if ``normalize_delta``) and the action normalizer (if this encoder owns it;

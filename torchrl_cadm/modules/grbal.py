@@ -110,10 +110,14 @@ class GrBALDynamics(KeyedModule):
 
     Example:
         >>> from torchrl_cadm.envs import get_task
-        >>> model = GrBALDynamics(get_task("pendulum"), hidden=(32, 32))  # doctest: +SKIP
-        >>> obs, act = torch.zeros(1, 5, 3), torch.zeros(1, 5, 1)
-        >>> model.predict(obs, act).shape  # doctest: +SKIP
-        torch.Size([1, 5, 3])
+        >>> model = GrBALDynamics(get_task("pendulum"), hidden=(32, 32), adapt_batch=4)
+        >>> obs, act = torch.randn(2, 5, 3), torch.rand(2, 4, 1)   # 2 envs, 4 transitions each
+        >>> params = model.adapt(obs[:, :-1], act, obs[:, 1:], torch.ones(2, 4, dtype=torch.bool))
+        >>> [p.shape for p in params[:2]]                           # one set of weights per env
+        [torch.Size([2, 4, 32]), torch.Size([2, 1, 32])]
+        >>> rows = torch.zeros(1, 2, 10, 3)                        # [1, B, N, obs_dim]
+        >>> model.rollout_step(rows, torch.zeros(1, 2, 10, 1), None, params)[0].shape
+        torch.Size([1, 2, 10, 3])
     """
 
     ensemble_size = 1
@@ -416,8 +420,11 @@ class GrBALHistoryPacker(KeyedModule):
         observation_key, delta_key, action_key, mask_key, context_key: TensorDict keys.
 
     Example:
-        >>> packer = GrBALHistoryPacker(model)  # doctest: +SKIP
-        >>> td = packer(env.reset())  # doctest: +SKIP
+        >>> from torchrl_cadm.envs import get_task, make_env
+        >>> model = GrBALDynamics(get_task("pendulum"), hidden=(32, 32), adapt_batch=4)
+        >>> env = make_env("pendulum", num_envs=2, history_length=model.history_length)
+        >>> GrBALHistoryPacker(model)(env.reset())["context"].shape   # [s_t, 4 deltas, 4 actions, 4 mask]
+        torch.Size([2, 23])
     """
 
     def __init__(

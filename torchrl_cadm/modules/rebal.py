@@ -43,8 +43,14 @@ class ReBALDynamics(KeyedModule):
         context_dim: ``2 * hidden_size``, the packed ``[h, c]`` the planner passes as context.
 
     Example:
-        >>> model = ReBALDynamics(task, hidden_size=32)  # doctest: +SKIP
-        >>> pred, state = model.sequence_output(obs, action)  # [B, T, *] -> [B, T, target], ([B, H], [B, H])
+        >>> from torchrl_cadm.envs import get_task
+        >>> model = ReBALDynamics(get_task("pendulum"), hidden_size=32)
+        >>> pred, (h, c) = model.sequence_output(torch.zeros(4, 7, 3), torch.zeros(4, 7, 1))
+        >>> pred.shape, h.shape
+        (torch.Size([4, 7, 3]), torch.Size([4, 32]))
+        >>> state = model.init_rollout_state(torch.cat([h, c], -1)[None, :, None, None], (1, 4, 10, 1))
+        >>> model.rollout_step(torch.zeros(1, 4, 10, 1, 3), torch.zeros(1, 4, 10, 1, 1), None, state)[0].shape
+        torch.Size([1, 4, 10, 1, 3])
     """
 
     ensemble_size = 1
@@ -199,9 +205,14 @@ class ReBALStateTracker(KeyedModule):
             keys are the model's ``hidden`` / ``cell`` keys.
 
     Example:
-        >>> tracker = ReBALStateTracker(model)  # doctest: +SKIP
-        >>> policy = TensorDictSequential(tracker, planner)  # doctest: +SKIP
-        >>> env = env.append_transform(tracker.make_tensordict_primer())  # doctest: +SKIP
+        >>> from torchrl_cadm.envs import get_task, make_env
+        >>> tracker = ReBALStateTracker(ReBALDynamics(get_task("pendulum"), hidden_size=8))
+        >>> env = make_env("pendulum", num_envs=2, history_length=1).append_transform(tracker.make_tensordict_primer())
+        >>> from tensordict.nn import TensorDictSequential
+        >>> from torchrl.envs.utils import RandomPolicy      # stands in for the planner
+        >>> td = env.rollout(3, TensorDictSequential(tracker, RandomPolicy(env.action_spec)))
+        >>> td["rebal", "h"].shape, td["context"].shape
+        (torch.Size([2, 3, 8]), torch.Size([2, 3, 16]))
     """
 
     def __init__(

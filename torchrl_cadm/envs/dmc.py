@@ -32,7 +32,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.libs.dm_control import DMControlEnv
 
 from torchrl_cadm.envs.base import check_regime, register_task
-from torchrl_cadm.envs.mujoco_tasks import _MassDampingTask
+from torchrl_cadm.envs.mujoco_tasks import _MassDampingTask, host_device
 
 _MASS_DAMPING_REGIMES = {
     "train": [{"mass": [0.75, 0.85, 1.0, 1.15, 1.25], "damping": [0.75, 0.85, 1.0, 1.15, 1.25]}],
@@ -147,7 +147,7 @@ class DMCTask(_MassDampingTask):
         return DMC_PRESETS[self.name]["regimes"][check_regime(regime)]
 
     def make_base_env(self, device: str | torch.device = "cpu"):
-        return FlatDMControlEnv(self.domain, self.task, device=device)
+        return FlatDMControlEnv(self.domain, self.task, device=host_device(device))
 
     def make_gym_env(self, **kwargs):
         raise ValueError(f"{self.name!r} is a dm_control task and has no gymnasium env; use make_base_env")

@@ -49,6 +49,18 @@ def _scalar(name: str, value) -> float:
     return float(arr.reshape(()))
 
 
+def host_device(device: str | torch.device | None) -> torch.device | None:
+    """``None`` (device-less) for CPU, else the device: the argument for a simulator wrapper's ``device``.
+
+    Example:
+        >>> host_device("cpu") is None
+        True
+    """
+    if device is None or torch.device(device).type == "cpu":
+        return None
+    return torch.device(device)
+
+
 def _subtree(model, root: str) -> np.ndarray:
     """Indices of body ``root`` and all its descendants in ``model``."""
     root_id = model.body(root).id
@@ -79,9 +91,11 @@ class MujocoTask(Task):
         return self.gym_env_class(**kwargs)
 
     def make_base_env(self, device: str | torch.device = "cpu"):
+        """``GymWrapper`` of :meth:`make_gym_env`; on CPU it is built device-less (its tensors are CPU
+        tensors anyway), which skips a per-step ``TensorDict.to(device)`` (~30 % of the wrapper's step)."""
         from torchrl.envs.libs.gym import GymWrapper
 
-        return GymWrapper(self.make_gym_env(), device=device)
+        return GymWrapper(self.make_gym_env(), device=host_device(device))
 
     def set_physics(self, base_env, params: Mapping[str, np.ndarray]) -> None:
         unknown = set(params) - set(self.parameter_names)

@@ -284,3 +284,13 @@ def test_plans_in_a_real_env_with_the_package_planner():
     assert adapted[0].shape[0] == 2 and (adapted[0] - model.weights[0]).abs().amax((1, 2)).min() > 0
     expected = model.adapt_from_context(GrBALHistoryPacker(model)(td[:, -1].clone())["context"])
     torch.testing.assert_close(adapted[0], expected[0])
+
+
+def test_loss_in_task_chunks_equals_one_pass():
+    model = make_model(seed=15)
+    obs, act, _ = simulate(20, 2 * M, seed=16)
+    seg = segments(obs, act, M, M, M)
+    seg["segment_mask"][3, 4:] = False
+    one, chunked = GrBALLoss(model)(seg), GrBALLoss(model, task_chunk=6)(seg)
+    for key in one.keys():
+        torch.testing.assert_close(one[key], chunked[key])

@@ -29,6 +29,8 @@ class GrBALLoss(LossModule):
     Keyword Args:
         first_order: drop the second-order term (first-order MAML).
         inner_steps, inner_lr: override the model's adaptation settings during meta-training.
+        task_chunk: tasks adapted per batched pass (memory is ``task_chunk`` x the model's weights);
+            larger batches, e.g. a validation set, are processed chunk by chunk.
 
     Input keys (``[B, M]`` segments; configurable with :meth:`set_keys`): ``observation``, ``action``,
     ``("next", "observation")``, ``segment_mask`` and, at step 0, the history keys
@@ -66,8 +68,12 @@ class GrBALLoss(LossModule):
         first_order: bool = False,
         inner_steps: int | None = None,
         inner_lr: float | None = None,
+        task_chunk: int = 64,
     ):
         super().__init__()
+        if task_chunk < 1:
+            raise ValueError(f"task_chunk must be >= 1, got {task_chunk}")
+        self.task_chunk = int(task_chunk)
         self.model = model
         self.first_order = bool(first_order)
         self.inner_steps = inner_steps
@@ -97,9 +103,9 @@ class GrBALLoss(LossModule):
         m = self.model.adapt_batch
         return states[:, -m:], actions[:, -m:], next_states[:, -m:], mask[:, -m:].bool()
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims != 2:
-            raise ValueError(f"GrBALLoss expects [B, M] segments, got batch size {tuple(tensordict.batch_size)}")
+    def task_terms(self, tensordict: TensorDictBase):
+        """Per-task ``(post, pre, valid, adapted)`` ``[B]`` for ``[B, M]`` segments: the adapted and the
+        meta weights' MSE on the segment, whether it has valid steps, whether it adapted."""
         k = self.tensor_keys
         model = self.model
         obs = tensordict.get(k.observation)
@@ -113,19 +119,27 @@ class GrBALLoss(LossModule):
         adapted = model.inner_update(
             meta, *inner, create_graph=not self.first_order, steps=self.inner_steps, lr=self.inner_lr
         )
-        valid = seg_mask.any(-1).to(obs.dtype)
         post = model.task_losses(adapted, obs, action, next_obs, seg_mask)
-        loss = (post * valid).sum() / valid.sum().clamp_min(1.0)
         with torch.no_grad():
             pre = model.task_losses(meta, obs, action, next_obs, seg_mask)
-            pre = (pre * valid).sum() / valid.sum().clamp_min(1.0)
-            adapted_fraction = (inner[3].sum(-1) >= model.min_history).to(obs.dtype).mean()
+        adapted_flag = inner[3].sum(-1) >= model.min_history
+        return post, pre, seg_mask.any(-1).to(obs.dtype), adapted_flag.to(obs.dtype)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims != 2:
+            raise ValueError(f"GrBALLoss expects [B, M] segments, got batch size {tuple(tensordict.batch_size)}")
+        # per-task weights cost B x (number of weights): large batches (validation) go in chunks
+        chunks = [self.task_terms(tensordict[i : i + self.task_chunk])
+                  for i in range(0, tensordict.shape[0], self.task_chunk)]
+        post, pre, valid, adapted = (torch.cat(parts) for parts in zip(*chunks))
+        count = valid.sum().clamp_min(1.0)
+        loss = (post * valid).sum() / count
         return TensorDict(
             {
                 "loss_grbal": loss,
-                "pre_adaptation_mse": pre.detach(),
+                "pre_adaptation_mse": ((pre * valid).sum() / count).detach(),
                 "post_adaptation_mse": loss.detach(),
-                "adapted_fraction": adapted_fraction,
+                "adapted_fraction": adapted.mean(),
             },
             batch_size=[],
         )

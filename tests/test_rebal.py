@@ -188,3 +188,25 @@ def test_tracker_in_a_real_env_rollout_with_the_package_planner():
     torch.testing.assert_close(td["rebal", "h"][:, 4], h, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(td["context"][:, 4], torch.cat([h, c], -1), rtol=1e-5, atol=1e-6)
     assert td["rebal", "h"][:, 0].abs().max() == 0
+
+
+def test_state_survives_a_torchrl_collector_across_batches():
+    from tensordict.nn import TensorDictSequential
+    from torchrl.collectors import Collector
+
+    from torchrl_cadm.envs import get_task, make_env
+    from torchrl_cadm.planners import DynamicsModelEnv, RandomShootingPlanner
+
+    task = get_task("pendulum")
+    torch.manual_seed(1)
+    model = ReBALDynamics(task, hidden_size=8)
+    tracker = ReBALStateTracker(model)
+    env = make_env(task, num_envs=2, seed=0, history_length=1).append_transform(tracker.make_tensordict_primer())
+    planner = RandomShootingPlanner(DynamicsModelEnv(model, task), planning_horizon=2, num_candidates=8, seed=0)
+    collector = Collector(env, TensorDictSequential(tracker, planner), frames_per_batch=8, total_frames=16)
+    batches = [b.clone() for b in collector]
+    collector.shutdown()
+    traj = torch.cat(batches, 1)  # [2, 8]: one episode per env, split over two batches
+    with torch.no_grad():
+        _, (h, _) = model.sequence_output(traj["observation"][:, :6], traj["action"][:, :6])
+    torch.testing.assert_close(traj["rebal", "h"][:, 6], h, rtol=1e-5, atol=1e-6)

@@ -219,10 +219,14 @@ class CaDMWorldModel(_EnsembleDynamics):
         member: which member the TensorDict forward reports (``None``: the ensemble mean).
 
     Example:
-        >>> model = CaDMWorldModel("pendulum", context_dim=10, ensemble_size=5, probabilistic=True)  # doctest: +SKIP
-        >>> obs, act = torch.randn(5, 32, 3), torch.randn(5, 32, 1)  # doctest: +SKIP
-        >>> model.predict(obs, act, torch.randn(5, 1, 10)).shape  # doctest: +SKIP
+        >>> model = CaDMWorldModel("pendulum", context_dim=10, ensemble_size=5, probabilistic=True)
+        >>> obs, act = torch.randn(5, 32, 3), torch.randn(5, 32, 1)
+        >>> model.fit_normalizers(obs, act, obs + 0.1 * torch.randn(5, 32, 3))
+        >>> model.predict(obs, act, torch.randn(5, 1, 10)).shape  # one context per member, broadcast over rows
         torch.Size([5, 32, 3])
+        >>> mean, logvar = model.normalized_output(obs, act, torch.randn(5, 1, 10))
+        >>> bool((logvar <= 0.5 + 1e-4).all() and (logvar >= -10).all())
+        True
     """
 
     def __init__(
@@ -266,8 +270,12 @@ class BackwardModel(_EnsembleDynamics):
             ``("backward", "observation")`` so the real observation is not overwritten); action_key, context_key.
 
     Example:
-        >>> fwd = CaDMWorldModel("pendulum", context_dim=10)  # doctest: +SKIP
-        >>> back = BackwardModel.from_forward(fwd)  # doctest: +SKIP
+        >>> fwd = CaDMWorldModel("pendulum", context_dim=10)
+        >>> back = BackwardModel.from_forward(fwd)
+        >>> back.obs_normalizer is fwd.obs_normalizer
+        True
+        >>> back.predict(torch.randn(1, 8, 3), torch.randn(1, 8, 1), torch.randn(1, 8, 10)).shape
+        torch.Size([1, 8, 3])
     """
 
     _backward = True

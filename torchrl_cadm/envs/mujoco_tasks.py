@@ -98,12 +98,7 @@ class MujocoTask(Task):
         return GymWrapper(self.make_gym_env(), device=host_device(device))
 
     def set_physics(self, base_env, params: Mapping[str, np.ndarray]) -> None:
-        unknown = set(params) - set(self.parameter_names)
-        if unknown:
-            raise ValueError(
-                f"unknown parameter(s) {sorted(unknown)} for task {self.name!r}; "
-                f"valid parameters: {', '.join(self.parameter_names)}"
-            )
+        self.check_parameters(params)
         self._apply(self._sim(base_env), params)
 
     def get_physics(self, base_env) -> dict[str, np.ndarray]:

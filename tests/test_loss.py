@@ -226,3 +226,16 @@ def test_fit_model_reports_per_epoch_losses_and_refits_normalizers(data):
     assert torch.allclose(fwd.target_normalizer.mean, target.mean(0), atol=1e-6)
     again = fit_model(loss, data, epochs=0, segment_length=M)
     assert again.train_loss == [] and again.valid_loss == []
+
+
+def test_fit_model_reads_a_torchrl_replay_buffer(data):
+    from torchrl_cadm.data import make_replay_buffer
+
+    rb = make_replay_buffer(1000, segment_length=2, batch_size=8)
+    rb.extend(data)
+    loss = CaDMLoss(CaDMWorldModel(TASK, hidden=(8,)), mode="future")
+    result = fit_model(loss, rb, epochs=2, batch_size=32, seed=1, valid_fraction=0.0)
+    assert len(result.train_loss) == 2 and math.isnan(result.valid_loss[0])
+    assert result.num_train_segments == len(data) and result.num_valid_segments == 0
+    with pytest.raises(ValueError, match="empty"):
+        fit_model(loss, make_replay_buffer(10), epochs=1)

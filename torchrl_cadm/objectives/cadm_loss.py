@@ -95,15 +95,21 @@ class CaDMLoss(LossModule):
     MSE averaged over members) and ``num_valid``.
 
     Example:
-        >>> from torchrl_cadm.modules import CaDMWorldModel, ContextEncoder, BackwardModel
+        >>> from tensordict import TensorDict
         >>> from torchrl_cadm.envs import get_task
+        >>> from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder
         >>> task = get_task("pendulum")
-        >>> enc = ContextEncoder(task.obs_dim, task.action_dim, history_length=10)
         >>> fwd = CaDMWorldModel(task, context_dim=10)
-        >>> bwd = BackwardModel(task, context_dim=10)
-        >>> loss = CaDMLoss(fwd, enc, bwd, beta=0.5)
-        >>> # out = loss(segments)   # segments: [B, M] from torchrl_cadm.data
-        >>> # sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        >>> enc = ContextEncoder(task.obs_dim, task.action_dim, history_length=10, action_normalizer=fwd.action_normalizer)
+        >>> loss = CaDMLoss(fwd, enc, BackwardModel.from_forward(fwd), beta=0.5)
+        >>> B, M, K = 4, 10, 10
+        >>> seg = TensorDict({"observation": torch.randn(B, M, 3), "action": torch.rand(B, M, 1) * 2 - 1,
+        ...     ("next", "observation"): torch.randn(B, M, 3), ("history", "observation_delta"): torch.zeros(B, M, K, 3),
+        ...     ("history", "action"): torch.zeros(B, M, K, 1), "segment_mask": torch.ones(B, M, dtype=torch.bool)}, [B, M])
+        >>> out = loss(seg)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_backward', 'loss_forward', 'loss_logvar_bounds', 'loss_weight_decay']
+        >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     """
 
     @dataclass

@@ -356,3 +356,21 @@ def test_planner_as_collector_policy():
     # every episode's first move is about 0.8 (0.5 * 0.8 = 0.4 reaches the target), then it stays near 0.4
     torch.testing.assert_close(batch["action"][first_steps], torch.full((2, 1), 0.8), atol=0.1, rtol=0)
     assert (batch["next", "observation"][first_steps] - 0.4).abs().max() < 0.05
+
+
+def test_planner_speed_benchmark_smoke(tmp_path):
+    import json
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import planner_speed
+
+    out = tmp_path / "speed.json"
+    results = planner_speed.main(["--envs", "2", "--candidates", "8", "--elites", "2", "--horizon", "2",
+                                  "--iterations", "1", "--repeats", "1", "--configs", "pets_cadm", "--out", str(out)])
+    assert [r["config"] for r in results] == ["pets_cadm"]
+    saved = json.loads(out.read_text())
+    assert saved["meta"]["command"].startswith("python ") and saved["meta"]["torch_version"]
+    for r in saved["results"]:
+        assert r["ms_per_plan"] > 0 and r["rows_per_s"] > 0 and r["ratio_to_floor"] > 0 and r["speedup_vs_torchrl"] > 0

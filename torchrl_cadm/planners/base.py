@@ -83,6 +83,8 @@ class ShootingPlannerBase(MPCPlannerBase):
     def draw(self, fn, shape, **kwargs) -> torch.Tensor:
         """Noise ``fn(shape, generator=..., device=..., **kwargs)`` with env rows ``shape[0]``."""
         device = self._mid.device
+        if self.generator is not None and self.generator.device != device:
+            self.manual_seed(self.seed)  # the planner moved to another device: restart its streams there
         if not self.batch_invariant_noise:
             return fn(shape, generator=self.generator, device=device, **kwargs)
         rows = [fn((1, *shape[1:]), generator=g, device=device, **kwargs) for g in self._row_generators(shape[0])]

@@ -1,0 +1,196 @@
+"""Planner speed: our batched CEM vs TorchRL's stock ``CEMPlanner`` and vs the compute floor.
+
+Model: HalfCheetah-sized ``CaDMWorldModel`` (18-d obs, 6-d action, 4x200 Swish, 10-d context).
+Configs (paper settings):
+
+- ``vanilla_cadm``: B=10 envs, N=200 candidates, H=30, 5 CEM iterations, one deterministic member;
+- ``pets_cadm``: B=10, N=200, P=20 particles, E=5 probabilistic members (TS-infinity), H=30, 5 iterations,
+  one context per member.
+
+For each config it reports ms per plan and model rows per second, the ratio to the compute floor (the
+bare ``predict`` calls on the same rows and shapes, no planner around them) and, where it applies, the
+speedup over TorchRL's stock ``CEMPlanner`` stepping a :class:`DynamicsModelEnv` over the same model
+(at ``B=1``, its stock use; particles ride in a feature dim of the observation). Timings interleave the
+variants and take medians. One JSON line per config on stdout; ``--out`` writes them with run metadata.
+
+Usage::
+
+    python benchmarks/planner_speed.py                      # full size, CPU, writes results/planner_speed.json
+    python benchmarks/planner_speed.py --quick --out ''     # fewer candidates, print only
+    python benchmarks/planner_speed.py --device cuda
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import torch
+from tensordict import TensorDict
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _meta import run_metadata  # noqa: E402
+
+from torchrl.modules.planners import CEMPlanner as StockCEMPlanner  # noqa: E402
+
+from torchrl_cadm.envs import get_task  # noqa: E402
+from torchrl_cadm.modules import CaDMWorldModel  # noqa: E402
+from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv, member_context  # noqa: E402
+from torchrl_cadm.planners.rollout import particle_layout  # noqa: E402
+
+CONFIGS = {
+    "vanilla_cadm": dict(ensemble_size=1, probabilistic=False, particles=1),
+    "pets_cadm": dict(ensemble_size=5, probabilistic=True, particles=20),
+}
+CONTEXT_DIM = 10
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device):
+    sync(device)
+    t0 = time.perf_counter()
+    fn()
+    sync(device)
+    return time.perf_counter() - t0
+
+
+def median_times(fns: dict, repeats: int, device) -> dict:
+    """Median seconds per call of each function, calls interleaved so load changes hit all alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            times[k].append(timed(fn, device))
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def start_td(b, obs_dim, ctx_shape, device, particles=None, gen=None):
+    obs_shape = (b, obs_dim) if particles is None else (b, particles, obs_dim)
+    obs = torch.randn(obs_shape, generator=gen).to(device)
+    ctx = torch.randn(b, *ctx_shape, generator=gen).to(device)
+    return TensorDict({"observation": obs, "context": ctx}, batch_size=[b], device=device)
+
+
+def floor_fn(model, b, n, p, horizon, iters, obs_dim, act_dim, ctx, device, gen):
+    """The bare model calls of one plan: ``horizon * iters`` predicts on ``[E, B, N, P/E]`` rows."""
+    e = model.ensemble_size
+    rows = (e, b, n, particle_layout(p, e))
+    obs = torch.randn(*rows, obs_dim, generator=gen).to(device)
+    act = torch.rand(b, n, horizon, act_dim, generator=gen).to(device) * 2 - 1
+    ctx_e = member_context(ctx, e, b)
+
+    @torch.no_grad()
+    def run():
+        for _ in range(iters):
+            for t in range(horizon):
+                a_t = act[None, :, :, t, None, :].expand(*rows, act_dim)
+                model.predict(obs, a_t, ctx_e)
+
+    return run
+
+
+def bench_config(name, spec, args, device):
+    task = get_task("halfcheetah")
+    e, p = spec["ensemble_size"], spec["particles"]
+    model = CaDMWorldModel(task, context_dim=CONTEXT_DIM, ensemble_size=e, probabilistic=spec["probabilistic"])
+    model = model.to(device).eval()
+    per_member = e > 1
+    ctx_shape = (e, CONTEXT_DIM) if per_member else (CONTEXT_DIM,)
+    b, n, h, iters, k = args.envs, args.candidates, args.horizon, args.iterations, args.elites
+    gen = torch.Generator().manual_seed(0)
+    env = DynamicsModelEnv(model, task, per_member_context=per_member, device=device)
+    planner = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k, num_particles=p,
+                         warm_start=False, seed=0)
+    td = start_td(b, task.obs_dim, ctx_shape, device, gen=gen)
+    floor = floor_fn(model, b, n, p, h, iters, task.obs_dim, task.action_dim, td["context"], device, gen)
+    fns = {"ours": lambda: planner(td.clone()), "floor": floor}
+    if not args.no_stock:
+        # stock CEM at B=1 (its usual use), with ours and the floor at B=1 for the same work
+        td1 = td[:1].clone()
+        stock_env = DynamicsModelEnv(model, task, per_member_context=per_member, device=device,
+                                     num_particles=None if p == 1 else p)
+        stock = StockCEMPlanner(stock_env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k)
+        std1 = start_td(1, task.obs_dim, ctx_shape, device, particles=None if p == 1 else p, gen=gen)
+        std1["context"] = td1["context"]
+        fns["ours_b1"] = lambda: planner(td1.clone())
+        fns["stock_b1"] = lambda: torch_no_grad(stock, std1.clone())
+        fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, task.obs_dim, task.action_dim, td1["context"], device, gen)
+    t = median_times(fns, args.repeats, device)
+    rows = b * n * p * h * iters
+    out = {
+        "config": name,
+        "device": str(device),
+        "envs": b, "candidates": n, "particles": p, "ensemble_size": e, "horizon": h, "iterations": iters,
+        "elites": k, "context_dim": CONTEXT_DIM,
+        "ms_per_plan": round(1e3 * t["ours"], 2),
+        "rows_per_s": round(rows / t["ours"]),
+        "floor_ms": round(1e3 * t["floor"], 2),
+        "ratio_to_floor": round(t["ours"] / t["floor"], 3),
+    }
+    if "stock_b1" in t:
+        out.update({
+            "ms_per_plan_b1": round(1e3 * t["ours_b1"], 2),
+            "stock_ms_per_plan_b1": round(1e3 * t["stock_b1"], 2),
+            "floor_ms_b1": round(1e3 * t["floor_b1"], 2),
+            "ratio_to_floor_b1": round(t["ours_b1"] / t["floor_b1"], 3),
+            "speedup_vs_torchrl": round(t["stock_b1"] / t["ours_b1"], 3),
+        })
+    return out
+
+
+def torch_no_grad(module, td):
+    with torch.no_grad():
+        return module(td)
+
+
+def main(argv=None):
+    start = time.time()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    parser.add_argument("--envs", type=int, default=10)
+    parser.add_argument("--candidates", type=int, default=200)
+    parser.add_argument("--horizon", type=int, default=30)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--elites", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--quick", action="store_true", help="50 candidates, 10 elites, 3 repeats")
+    parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's stock CEMPlanner")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                                      "planner_speed.json"), help="results file ('' for none)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.candidates, args.elites, args.repeats = 50, 10, 3
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    results = []
+    for name in args.configs:
+        res = bench_config(name, CONFIGS[name], args, device)
+        print(json.dumps(res), flush=True)
+        results.append(res)
+    if args.out:
+        meta = run_metadata(sys.argv if argv is None else ["benchmarks/planner_speed.py", *argv], start)
+        meta["torch_threads"] = torch.get_num_threads()
+        if device.type == "cuda":
+            meta["gpu"] = torch.cuda.get_device_name(device)
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump({"meta": meta, "results": results}, f, indent=2)
+            f.write("\n")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -147,6 +147,20 @@ class Task(abc.ABC):
         return TASK_PRESETS[self.name]["regimes"][check_regime(regime)]
 
 
+def host_device(device: str | torch.device | None) -> torch.device | None:
+    """The ``device`` argument for a simulator wrapper: ``None`` (device-less) on CPU, else the device.
+
+    A device-less ``GymWrapper`` skips a per-step ``TensorDict.to(device)``; its tensors are CPU tensors anyway.
+
+    Example:
+        >>> host_device("cpu") is None
+        True
+    """
+    if device is None or torch.device(device).type == "cpu":
+        return None
+    return torch.device(device)
+
+
 def check_regime(regime: str) -> str:
     """Return ``regime`` if it is one of :data:`REGIMES`, else raise a ``ValueError`` listing them."""
     if regime not in REGIMES:

@@ -23,7 +23,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.envs.classic_control.pendulum import PendulumEnv, angle_normalize
 from torchrl.envs import GymWrapper
 
-from torchrl_cadm.envs.base import Task, register_task
+from torchrl_cadm.envs.base import Task, host_device, register_task
 from torchrl_cadm.envs.presets import TASK_PRESETS
 
 _X_LIMIT = 2.4
@@ -79,7 +79,7 @@ class _ClassicTask(Task):
     attributes: dict[str, str]  # parameter name -> env attribute
 
     def make_base_env(self, device="cpu"):
-        return GymWrapper(self.env_class(), device=device)
+        return GymWrapper(self.env_class(), device=host_device(device))
 
     def get_physics(self, base_env) -> dict[str, np.ndarray]:
         env = base_env._env.unwrapped

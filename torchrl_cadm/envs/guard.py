@@ -57,10 +57,15 @@ class InstabilityGuard(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         obs = next_tensordict.get(self.observation_key)
         reward = next_tensordict.get(self.reward_key)
+        unstable = self.task.unstable(self.simulator)
+        # fast path (every normal step): one reduction; NaN/Inf anywhere makes the sum non-finite
+        if not unstable and bool(torch.isfinite(obs.sum() + reward.sum())):
+            self._last_obs = obs
+            return next_tensordict
         batch = next_tensordict.batch_size
         nb = len(batch)
         bad = ~torch.isfinite(obs).reshape(*batch, -1).all(-1) | ~torch.isfinite(reward).reshape(*batch, -1).all(-1)
-        if self.task.unstable(self.simulator):
+        if unstable:
             bad = torch.ones_like(bad)
         if bad.any():
             self.num_unstable += int(bad.sum())

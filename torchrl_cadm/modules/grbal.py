@@ -378,7 +378,7 @@ class GrBALDynamics(KeyedModule):
 
     def predict(self, obs, action, context=None, sample=True):
         """Next observation ``[1, *b, obs_dim]``: with ``theta*`` (``context=None``) or adapted from packed
-        contexts ``[B, ctx]`` (rows ``[1, B, ...]``; this adapts on every call, planners use the hooks)."""
+        contexts ``[B, ctx]`` (rows ``[1, B, ...]``; the adaptation is cached as in :meth:`init_rollout_state`)."""
         batch = obs.shape[:-1]
         return self._predict_with(self.init_rollout_state(context, batch), obs, action)
 

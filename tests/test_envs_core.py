@@ -177,6 +177,11 @@ def test_bad_inputs_name_the_valid_choices():
         gymnasium.make("torchrl_cadm/CartPole-v0", regime="easy")
 
 
+def test_task_without_presets_asks_for_corners():
+    with pytest.raises(ValueError, match="no preset regimes"):
+        make_env(_WarningTask(), "train")
+
+
 def test_custom_regime():
     env = make_env("pendulum", regime=[{"mass": [0.33], "length": [1.7]}], num_envs=2, history_length=1)
     td = env.reset()

@@ -144,7 +144,13 @@ class Task(abc.ABC):
     # ---------------------------------------------------------------- presets
     def regime_corners(self, regime: str) -> list[dict[str, list]]:
         """The corners of ``regime`` (see :mod:`torchrl_cadm.envs.presets`)."""
-        return TASK_PRESETS[self.name]["regimes"][check_regime(regime)]
+        check_regime(regime)
+        if self.name not in TASK_PRESETS:
+            raise ValueError(
+                f"task {self.name!r} has no preset regimes; pass a list of corners as the regime "
+                "or override Task.regime_corners"
+            )
+        return TASK_PRESETS[self.name]["regimes"][regime]
 
 
 def host_device(device: str | torch.device | None) -> torch.device | None:

@@ -101,7 +101,8 @@ def floor_fn(model, b, n, p, horizon, iters, obs_dim, act_dim, ctx, device, gen)
 def bench_config(name, spec, args, device):
     task = get_task("halfcheetah")
     e, p = spec["ensemble_size"], spec["particles"]
-    model = CaDMWorldModel(task, context_dim=CONTEXT_DIM, ensemble_size=e, probabilistic=spec["probabilistic"])
+    model = CaDMWorldModel(task, context_dim=CONTEXT_DIM, ensemble_size=e, probabilistic=spec["probabilistic"],
+                           hidden=tuple(args.hidden))
     model = model.to(device).eval()
     per_member = e > 1
     ctx_shape = (e, CONTEXT_DIM) if per_member else (CONTEXT_DIM,)
@@ -130,7 +131,7 @@ def bench_config(name, spec, args, device):
         "config": name,
         "device": str(device),
         "envs": b, "candidates": n, "particles": p, "ensemble_size": e, "horizon": h, "iterations": iters,
-        "elites": k, "context_dim": CONTEXT_DIM,
+        "elites": k, "context_dim": CONTEXT_DIM, "hidden": list(args.hidden),
         "ms_per_plan": round(1e3 * t["ours"], 2),
         "rows_per_s": round(rows / t["ours"]),
         "floor_ms": round(1e3 * t["floor"], 2),
@@ -163,6 +164,7 @@ def main(argv=None):
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--elites", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--hidden", type=int, nargs="+", default=[200] * 4, help="model hidden widths")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--quick", action="store_true", help="50 candidates, 10 elites, 3 repeats")
     parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's stock CEMPlanner")

@@ -368,8 +368,8 @@ def test_planner_speed_benchmark_smoke(tmp_path):
 
     out = tmp_path / "speed.json"
     results = planner_speed.main(["--envs", "2", "--candidates", "8", "--elites", "2", "--horizon", "2",
-                                  "--iterations", "1", "--repeats", "1", "--configs", "pets_cadm", "--out", str(out)])
-    assert [r["config"] for r in results] == ["pets_cadm"]
+                                  "--iterations", "1", "--repeats", "1", "--hidden", "8", "--out", str(out)])
+    assert [r["config"] for r in results] == ["vanilla_cadm", "pets_cadm"]
     saved = json.loads(out.read_text())
     assert saved["meta"]["command"].startswith("python ") and saved["meta"]["torch_version"]
     for r in saved["results"]:

@@ -1,1 +1,39 @@
-"""training"""
+"""Training: model fitting, the iteration loop every recipe shares, evaluation, checkpoints, run directories.
+
+Example:
+    >>> from torchrl_cadm.training import resolve_config
+    >>> resolve_config({"task": "cartpole", "method": "cadm_vanilla", "preset": "tiny"})["planner"]["type"]
+    'rs'
+"""
+
+from torchrl_cadm.training.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_cadm.training.config import DEFAULTS, PRESETS, paper_departures, resolve_config, validate_config
+from torchrl_cadm.training.evaluate import evaluate, make_eval_env, run_episodes
+from torchrl_cadm.training.fit import FitResult, fit_model
+from torchrl_cadm.training.loop import collect, train
+from torchrl_cadm.training.methods import MethodParts, MethodSpec, get_method, method_names, register_method
+from torchrl_cadm.training.report import format_table, summarize_run
+
+__all__ = [
+    "DEFAULTS",
+    "FitResult",
+    "MethodParts",
+    "MethodSpec",
+    "PRESETS",
+    "collect",
+    "evaluate",
+    "fit_model",
+    "format_table",
+    "get_method",
+    "load_checkpoint",
+    "make_eval_env",
+    "method_names",
+    "paper_departures",
+    "register_method",
+    "resolve_config",
+    "run_episodes",
+    "save_checkpoint",
+    "summarize_run",
+    "train",
+    "validate_config",
+]

@@ -1,0 +1,321 @@
+"""The iteration loop every recipe shares: collect, fit, evaluate, log, checkpoint.
+
+One iteration (the paper's protocol, sizes from the config):
+
+1. collect ``episodes_per_iteration`` complete episodes with a TorchRL
+   :class:`~torchrl.collectors.Collector` over ``make_env(task, regime="train")``: random actions in
+   iteration 0, then the method's policy (context encoder, then planner);
+2. extend the replay buffer (trajectory ids made unique across iterations) and ``fit_model`` on all of it;
+3. evaluate on the train / moderate / extreme corners with a fixed evaluation seed, every episode of
+   every regime batched into one planner call per step;
+4. log (TorchRL loggers), write ``results.json`` and the learning curve, checkpoint atomically.
+
+Every iteration depends only on the models, optimizer, buffer, RNG states and iteration number (the
+collection env is reseeded from the run seed and the iteration), so ``resume=<run dir>`` continues a run
+exactly where its last checkpoint left it. Ctrl-C stops after writing the results of the completed
+iterations; the last checkpoint stays valid.
+
+Example:
+    >>> results = train({"task": "pendulum", "method": "vanilla_dm", "preset": "tiny",
+    ...                  "progress": False})                                    # doctest: +SKIP
+    >>> results["summary"]["final"]["returns"]["train"]["mean"]                 # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from torchrl_cadm.training import checkpoint as ckpt
+from torchrl_cadm.training import run_dir as rd
+from torchrl_cadm.training.config import episode_length, paper_departures, resolve_config
+from torchrl_cadm.training.report import format_table, summarize_run
+
+TRAJ_KEY = ("collector", "traj_ids")
+# entries of a collected step the buffer does not need (the history of the next step, its physics)
+_DROP_KEYS = (("next", "history"), ("next", "physics"))
+# what a resumed run may change; everything else comes from the run directory's config
+_RESUMABLE = {("protocol", "iterations"), ("progress",), ("logger",)}
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _resume_config(cfg: Mapping) -> dict:
+    saved = rd.load_config(str(cfg["resume"]))
+    for path in _RESUMABLE:
+        value = cfg
+        for key in path:
+            value = value.get(key) if isinstance(value, Mapping) else None
+        if value is not None:
+            target = saved
+            for key in path[:-1]:
+                target = target[key]
+            target[path[-1]] = value
+    saved["resume"] = None
+    saved["run_dir"] = os.path.abspath(str(cfg["resume"]))
+    return resolve_config(saved)
+
+
+def _make_logger(cfg: Mapping, run_dir: str):
+    if cfg["logger"] == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs = {"project": "torchrl_cadm"} if cfg["logger"] == "wandb" else {}
+    return get_logger(cfg["logger"], logger_name=run_dir, experiment_name="logs", **kwargs)
+
+
+def _log(logger, values: Mapping[str, float], step: int) -> None:
+    if logger is None:
+        return
+    for name, value in values.items():
+        if value is not None and np.isfinite(value):
+            logger.log_scalar(name, float(value), step=step)
+
+
+def collect(env, policy, num_episodes: int, seed: int) -> tuple:
+    """``num_episodes`` complete episodes from ``env`` with a TorchRL ``Collector`` (``policy=None``: random).
+
+    Returns:
+        ``(data, returns)``: the flat ``[frames]`` tensordict of steps and the ``[num_episodes]`` returns.
+    """
+    from torchrl.collectors import Collector
+
+    env.set_seed(seed)
+    # a new collector resets the env: every call starts fresh episodes; frames_per_batch is only the
+    # polling granularity of trajs_per_batch (do not set reset_at_each_iter: it resets every poll)
+    chunk = env.batch_size.numel() * min(50, _episode_length(env))
+    collector = Collector(env, policy, frames_per_batch=chunk, total_frames=-1, trajs_per_batch=num_episodes,
+                          traj_format="cat")
+    try:
+        data = next(iter(collector))
+    finally:
+        collector.shutdown(close_env=False)
+    ids = data.get(TRAJ_KEY).reshape(-1)
+    reward = data.get(("next", "reward")).reshape(-1).double()
+    uniq, inv = torch.unique(ids, return_inverse=True)
+    returns = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, reward)
+    return data.exclude(*_DROP_KEYS), returns
+
+
+def _step_counter(env):
+    from torchrl.envs import StepCounter
+
+    for t in env.transform:
+        if isinstance(t, StepCounter):
+            return t
+    raise ValueError(f"{env} has no StepCounter transform")
+
+
+def set_episode_length(env, steps: int) -> None:
+    """Truncate the episodes of a ``make_env``-style env at ``steps`` (its ``StepCounter``'s limit)."""
+    _step_counter(env).max_steps = int(steps)
+
+
+def _episode_length(env) -> int:
+    return int(_step_counter(env).max_steps)
+
+
+def _parameters(parts) -> list[torch.nn.Parameter]:
+    seen, params = set(), []
+    for module in (*parts.modules.values(), parts.loss):
+        for p in module.parameters():
+            if id(p) not in seen:
+                seen.add(id(p))
+                params.append(p)
+    return params
+
+
+def _stats(values: torch.Tensor) -> dict:
+    v = values.tolist()
+    return {"mean": float(np.mean(v)), "std": float(np.std(v)), "returns": v}
+
+
+class _Progress:
+    def __init__(self, enabled: bool, total: int, initial: int, desc: str):
+        self.bar = None
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, desc=desc, unit="it", dynamic_ncols=True)
+
+    def phase(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(text)
+
+    def step_callback(self, label: str, total: int) -> Callable[[int], None] | None:
+        if self.bar is None:
+            return None
+
+        def on_step(t: int) -> None:
+            if t % 10 == 0 or t == total - 1:
+                self.bar.set_postfix_str(f"{label} step {t + 1}/{total}")
+
+        return on_step
+
+    def advance(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix_str(text)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
+          hooks: Sequence[Callable[[dict], None]] = (), verbose: bool = True) -> dict:
+    """Run (or resume) one recipe: the config is validated before any env, model or file is made.
+
+    Args:
+        cfg: a recipe config (see :mod:`torchrl_cadm.training.config`); ``resume=<run dir>`` continues that
+            run with its saved config (only ``protocol.iterations``, ``progress`` and ``logger`` may change).
+        argv: the command line recorded in ``results.json`` (default ``sys.argv``).
+        hooks: called with each iteration's record after its checkpoint (tests use one to interrupt).
+        verbose: print the protocol note and the final table.
+
+    Returns:
+        the content of ``results.json`` (``status`` is ``"complete"`` or ``"interrupted"``).
+    """
+    from torchrl_cadm.data import make_replay_buffer
+    from torchrl_cadm.envs import get_task, make_env
+    from torchrl_cadm.training.evaluate import evaluate, make_eval_env
+    from torchrl_cadm.training.fit import fit_model
+    from torchrl_cadm.training.methods import get_method
+
+    start = time.time()
+    cfg = dict(cfg or {})
+    cfg = _resume_config(cfg) if cfg.get("resume") else resolve_config(cfg)
+    run_dir = rd.make_run_dir(cfg)
+    rd.save_config(run_dir, cfg)
+    p, m = cfg["protocol"], cfg["model"]
+    departures = paper_departures(cfg)
+    if verbose:
+        note = "the paper's protocol" if not departures else "NOT the paper's protocol: " + "; ".join(departures)
+        print(f"[torchrl_cadm] {cfg['method']} on {cfg['task']}, preset={cfg['preset']} ({note})\n"
+              f"[torchrl_cadm] run directory: {run_dir}", flush=True)
+
+    if cfg["threads"]:
+        torch.set_num_threads(cfg["threads"])
+    seed_everything(cfg["seed"])
+    task = get_task(cfg["task"])
+    spec = get_method(cfg["method"])
+    parts = spec.build(spec, task, cfg)
+    optimizer = torch.optim.Adam(_parameters(parts), lr=float(p["lr"]))
+    steps = episode_length(cfg)
+    capacity = p["iterations"] * p["episodes_per_iteration"] * steps + 1
+    buffer = make_replay_buffer(capacity, segment_length=m["future_length"], batch_size=p["batch_size"])
+    history: list[dict] = []
+    first, next_traj, elapsed = 0, 0, 0.0
+    ckpt_path = os.path.join(run_dir, ckpt.CHECKPOINT_NAME)
+    if os.path.isfile(ckpt_path):
+        restored = ckpt.restore_training_state(ckpt.load_checkpoint(ckpt_path, cfg["device"]), modules=parts.modules,
+                                               optimizer=optimizer, buffer=buffer)
+        first = restored["iteration"] + 1
+        history = list(restored["extra"]["history"])
+        next_traj, elapsed = restored["extra"]["next_traj_id"], restored["extra"]["elapsed_s"]
+        if verbose:
+            print(f"[torchrl_cadm] resumed after iteration {restored['iteration']}", flush=True)
+    logger = _make_logger(cfg, run_dir)
+    if logger is not None and first == 0:
+        logger.log_hparams({k: str(v) for k, v in cfg.items()})
+
+    device = cfg["device"]
+    collect_env = make_env(task, "train", num_envs=p["num_envs"], seed=cfg["seed"], device=device,
+                           history_length=m["history_length"])
+    set_episode_length(collect_env, steps)
+    eval_env, layout = None, None
+    if p["eval_episodes_per_corner"] > 0:
+        eval_env, layout = make_eval_env(task, p["eval_regimes"], p["eval_episodes_per_corner"],
+                                         history_length=m["history_length"], device=device)
+        set_episode_length(eval_env, steps)
+    status = "complete"
+    bar = _Progress(bool(cfg["progress"]), p["iterations"], first, f"{cfg['method']}/{cfg['task']}")
+
+    def results() -> dict:
+        meta = rd.run_metadata(list(argv if argv is not None else sys.argv), start)
+        meta["wall_time_s"] = round(elapsed + time.time() - start, 3)
+        meta["session_wall_time_s"] = round(time.time() - start, 3)
+        return {"metadata": meta, "status": status, "method": cfg["method"], "method_label": spec.label,
+                "task": cfg["task"], "seed": cfg["seed"], "preset": cfg["preset"],
+                "paper_protocol": not departures, "protocol_departures": departures, "config": cfg,
+                "iterations": history, "summary": summarize_run(history)}
+
+    try:
+        for it in range(first, p["iterations"]):
+            record = {"iteration": it}
+            t0 = time.time()
+            random_actions = it == 0 and bool(p["random_first_iteration"])
+            bar.phase(f"collect ({'random' if random_actions else 'planner'})")
+            data, ep_returns = collect(collect_env, None if random_actions else parts.policy,
+                                       p["episodes_per_iteration"], seed=cfg["seed"] * 100_003 + it)
+            ids = data.get(TRAJ_KEY)
+            data.set(TRAJ_KEY, ids + next_traj)
+            next_traj += int(ids.max()) + 1
+            buffer.extend(data)
+            t1 = time.time()
+            bar.phase("fit")
+            fit = fit_model(parts.loss, buffer, epochs=p["epochs"], batch_size=p["batch_size"], optimizer=optimizer,
+                            valid_fraction=float(p["valid_fraction"]), segment_length=m["future_length"])
+            t2 = time.time()
+            evaluation = None
+            if eval_env is not None and (it % p["eval_every"] == 0 or it == p["iterations"] - 1):
+                evaluation = evaluate(eval_env, layout, parts.policy, seed=p["eval_seed"],
+                                      max_steps=steps, on_step=bar.step_callback("eval", steps))
+            t3 = time.time()
+            record.update(random_actions=random_actions, frames=len(buffer), collect_return=_stats(ep_returns),
+                          fit=fit.as_dict(), eval=evaluation,
+                          time_s={"collect": t1 - t0, "fit": t2 - t1, "eval": t3 - t2, "iteration": t3 - t0})
+            history.append(record)
+            scalars = {"train/collect_return": record["collect_return"]["mean"], "train/frames": len(buffer),
+                       "fit/train_loss": fit.train_loss[-1] if fit.train_loss else None,
+                       "fit/valid_loss": fit.valid_loss[-1] if fit.valid_loss else None,
+                       **{f"time/{k}": v for k, v in record["time_s"].items()}}
+            for regime, ev in (evaluation or {}).items():
+                scalars[f"eval/{regime}/return"] = ev["mean"]
+                scalars.update({f"eval/{regime}/corner{c}": corner["mean"] for c, corner in enumerate(ev["corners"])})
+            _log(logger, scalars, it)
+            ckpt.save_checkpoint(ckpt_path, ckpt.training_state(
+                iteration=it, modules=parts.modules, optimizer=optimizer, buffer=buffer,
+                extra={"history": history, "next_traj_id": next_traj, "elapsed_s": elapsed + time.time() - start}))
+            _write_outputs(run_dir, results(), cfg)
+            ev_text = " ".join(f"{r}={v['mean']:.1f}" for r, v in (evaluation or {}).items())
+            bar.advance(f"it {it}: collect={record['collect_return']['mean']:.1f} {ev_text}")
+            for hook in hooks:
+                hook(record)
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        bar.close()
+        collect_env.close()
+        if eval_env is not None:
+            eval_env.close()
+    out = results()
+    _write_outputs(run_dir, out, cfg)
+    if verbose:
+        if status == "interrupted":
+            print(f"[torchrl_cadm] interrupted; the last checkpoint is in {run_dir}; continue with "
+                  f"resume={run_dir}", flush=True)
+        title = f"{spec.label} on {cfg['task']} (preset={cfg['preset']}, {len(history)} iterations, " \
+                f"{out['metadata']['wall_time_s']:.0f} s)"
+        print(format_table(out["summary"], title), flush=True)
+    return out
+
+
+def _write_outputs(run_dir: str, results: dict, cfg: Mapping) -> None:
+    rd.write_json(os.path.join(run_dir, rd.RESULTS_NAME), results)
+    if any(h.get("eval") for h in results["iterations"]):
+        rd.plot_learning_curve([h for h in results["iterations"] if h.get("eval")],
+                               os.path.join(run_dir, rd.CURVE_NAME),
+                               title=f"{results['method_label']} on {cfg['task']} (preset={cfg['preset']})")

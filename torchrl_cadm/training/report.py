@@ -1,0 +1,56 @@
+"""Summaries of a run's per-iteration evaluations: the best and the final iteration, and a printed table.
+
+The paper selects "the model with the highest average return during training" and reports its test
+returns; we pick the evaluated iteration with the highest mean return on the ``train`` regime (on the mean
+over the evaluated regimes when ``train`` is not evaluated) and report every regime at that iteration,
+beside the final iteration's returns.
+
+Example:
+    >>> history = [{"iteration": 0, "eval": {"train": {"mean": 1.0, "std": 0.0}}},
+    ...            {"iteration": 1, "eval": {"train": {"mean": 3.0, "std": 0.5}}}]
+    >>> summarize_run(history)["best"]["iteration"]
+    1
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+
+def _selection_score(evaluation: Mapping) -> float:
+    if "train" in evaluation:
+        return evaluation["train"]["mean"]
+    return sum(v["mean"] for v in evaluation.values()) / len(evaluation)
+
+
+def _entry(record: Mapping) -> dict:
+    return {"iteration": record["iteration"],
+            "returns": {r: {"mean": v["mean"], "std": v["std"]} for r, v in record["eval"].items()}}
+
+
+def summarize_run(history: Sequence[Mapping]) -> dict:
+    """``{"best": {...}, "final": {...}}`` over the evaluated iterations of ``history`` (``{}`` if none).
+
+    Each entry is ``{"iteration": i, "returns": {regime: {"mean", "std"}}}``.
+    """
+    evaluated = [h for h in history if h.get("eval")]
+    if not evaluated:
+        return {}
+    best = max(evaluated, key=lambda h: _selection_score(h["eval"]))
+    return {"best": _entry(best), "final": _entry(evaluated[-1]),
+            "selection": "highest mean return on the train regime (paper: best iteration during training)"}
+
+
+def format_table(summary: Mapping, title: str = "") -> str:
+    """A small text table: rows best / final, columns the regimes, cells ``mean +- std``."""
+    if not summary:
+        return f"{title}\n(no evaluation yet)"
+    regimes = list(summary["final"]["returns"])
+    head = f"{'':>16}" + "".join(f"{r:>20}" for r in regimes)
+    lines = [title, head] if title else [head]
+    for name in ("best", "final"):
+        entry = summary[name]
+        label = f"{name} (it {entry['iteration']})"
+        cells = "".join(f"{entry['returns'][r]['mean']:>11.1f} +-{entry['returns'][r]['std']:>6.1f}" for r in regimes)
+        lines.append(f"{label:>16}{cells}")
+    return "\n".join(lines)

@@ -1,0 +1,157 @@
+"""Run directories: naming, the saved config, ``results.json`` with metadata, and the learning-curve plot.
+
+Layout of a run directory::
+
+    config.yaml         the resolved config (what ``resume=<run dir>`` reloads)
+    checkpoint.pt       the last completed iteration (atomic)
+    logs/scalars/*.csv  TorchRL CSVLogger output (tensorboard / wandb beside it when asked for)
+    results.json        metadata + per-iteration returns per regime and corner, fit losses, timing
+    learning_curve.png  evaluation return per regime against iteration
+
+Example:
+    >>> import tempfile
+    >>> d = make_run_dir({"method": "pets", "task": "pendulum", "preset": "tiny", "seed": 0,
+    ...                   "run_dir": tempfile.mkdtemp() + "/r"})
+    >>> os.path.isdir(d)
+    True
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import shlex
+import subprocess
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+
+import torch
+
+CONFIG_NAME = "config.yaml"
+RESULTS_NAME = "results.json"
+CURVE_NAME = "learning_curve.png"
+
+
+def make_run_dir(cfg: Mapping, root: str = "runs") -> str:
+    """Create the run directory: ``cfg["run_dir"]`` if set, else ``<root>/<method>-<task>-<preset>-s<seed>-<time>``.
+
+    A name already taken gets a ``-1``, ``-2``... suffix, so parallel or multirun jobs never share one.
+    """
+    base = cfg.get("run_dir")
+    if not base:
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        base = os.path.join(root, f"{cfg['method']}-{cfg['task']}-{cfg['preset']}-s{cfg['seed']}-{stamp}")
+    path, n = base, 0
+    while True:
+        try:
+            os.makedirs(path)
+            return os.path.abspath(path)
+        except FileExistsError:
+            if not os.listdir(path):
+                return os.path.abspath(path)
+            n += 1
+            path = f"{base}-{n}"
+
+
+def save_config(run_dir: str, cfg: Mapping) -> None:
+    """Write the resolved config as YAML (``config.yaml``)."""
+    from omegaconf import OmegaConf
+
+    write_text_atomic(os.path.join(run_dir, CONFIG_NAME), OmegaConf.to_yaml(OmegaConf.create(dict(cfg))))
+
+
+def load_config(run_dir: str) -> dict:
+    """Read ``config.yaml`` of a run directory.
+
+    Raises:
+        FileNotFoundError: when ``run_dir`` holds no ``config.yaml`` (not a run directory).
+    """
+    from omegaconf import OmegaConf
+
+    path = os.path.join(run_dir, CONFIG_NAME)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir!r} is not a run directory: it has no {CONFIG_NAME}")
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and :func:`os.replace`."""
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_json(path: str, obj) -> None:
+    """Write ``obj`` as indented JSON, atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=1, default=_json_default) + "\n")
+
+
+def _json_default(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    return str(obj)
+
+
+def _git_commit() -> str:
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10,
+                             check=True)
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_metadata(argv: Sequence[str], start_time: float) -> dict:
+    """Command, git commit, UTC date, machine, torch version and wall time of a run (for ``results.json``).
+
+    Args:
+        argv: the command line (``sys.argv``).
+        start_time: ``time.time()`` at the start of the run.
+    """
+    return {
+        "command": "python " + " ".join(shlex.quote(a) for a in argv),
+        "git_commit": _git_commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "torch_version": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "wall_time_s": round(time.time() - start_time, 3),
+    }
+
+
+def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") -> None:
+    """Plot the mean evaluation return of every regime against iteration (PNG).
+
+    Args:
+        history: per-iteration records with ``"iteration"`` and ``"eval"``: ``{regime: {"mean", "std"}}``.
+        path: output file.
+        title: figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    regimes = [r for r in (history[-1].get("eval") or {})] if history else []
+    for regime in regimes:
+        pts = [(h["iteration"], h["eval"][regime]["mean"], h["eval"][regime]["std"]) for h in history
+               if h.get("eval") and regime in h["eval"]]
+        xs, ms, ss = zip(*pts)
+        ax.errorbar(xs, ms, yerr=ss, marker="o", capsize=3, label=regime)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    if regimes:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -122,7 +122,7 @@ class SegmentSampler(Sampler):
         """The (cached) segment index over the frames in ``storage``."""
         n = len(storage)
         if self._index is None or self._index.num_segments != n:
-            data = storage.get(torch.arange(n))
+            data = storage.get(slice(0, n))  # a view for tensor storages: no copy of the other keys
             self._index = SegmentIndex(episode_ids(data, self.traj_key, self.done_key), self.segment_length)
         return self._index
 

@@ -102,7 +102,7 @@ def evaluate_segments(
         index: the segment index over ``data``.
         starts: 1-d segment starts.
         batch_size: segments per forward pass.
-        keys: keys to gather (default ``loss_module.in_keys`` plus the history keys).
+        keys: keys to gather (default ``loss_module.in_keys``).
 
     Returns:
         ``{name: value}`` for every entry of the loss output plus ``"prediction_loss"``, weighted by the
@@ -184,7 +184,7 @@ def fit_model(
     boot = bootstrap_starts(train_starts, ensemble_size, generator)  # [E or 1, N]
     if optimizer is None:
         optimizer = torch.optim.Adam(loss_module.parameters(), lr=lr)
-    keys = list(dict.fromkeys([*loss_module.in_keys, *HISTORY_KEYS]))
+    keys = list(loss_module.in_keys)
     device = _device(loss_module)
     result = FitResult(num_train_segments=train_starts.numel(), num_valid_segments=valid_starts.numel())
     n_batches = math.ceil(boot.shape[1] / batch_size)

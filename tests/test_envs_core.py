@@ -116,7 +116,7 @@ def test_same_seed_same_sequence_and_workers_differ():
 
 
 def test_parallel_env_workers_differ():
-    env = make_env("pendulum", num_envs=2, seed=0, history_length=2, parallel=True)
+    env = make_env("pendulum", num_envs=2, seed=0, history_length=2, parallel=True, mp_start_method="fork")
     try:
         seq = _physics_sequence(env, 8, "mass")
         assert not torch.equal(seq[:, 0], seq[:, 1])

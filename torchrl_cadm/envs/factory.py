@@ -34,7 +34,8 @@ def make_single_env(task: Task | str, regime="train", device="cpu") -> Transform
 
 
 def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | None = 0,
-             device: str | torch.device = "cpu", history_length: int = 10, parallel: bool = False) -> TransformedEnv:
+             device: str | torch.device = "cpu", history_length: int = 10, parallel: bool = False, *,
+             mp_start_method: str | None = None) -> TransformedEnv:
     """Build the batched env of a task: ``num_envs`` randomized workers, history, step counting.
 
     Layout: ``TransformedEnv(SerialEnv|ParallelEnv(num_envs, make_single_env), Compose(TransitionHistory,
@@ -51,6 +52,8 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
         history_length: K of :class:`TransitionHistory` (0 disables the history).
         parallel: use a :class:`~torchrl.envs.ParallelEnv` (one process per env) instead of a
             :class:`~torchrl.envs.SerialEnv`.
+        mp_start_method: multiprocessing start method of the :class:`~torchrl.envs.ParallelEnv` workers
+            (``"fork"`` starts much faster than TorchRL's default ``"spawn"``); ignored for serial envs.
 
     Raises:
         ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``.
@@ -71,8 +74,11 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
     if isinstance(history_length, bool) or not isinstance(history_length, int) or history_length < 0:
         raise ValueError(f"history_length must be an int >= 0, got {history_length!r}")
     create = functools.partial(make_single_env, task.name if _is_registered(task) else task, regime, device)
-    batched_cls = ParallelEnv if parallel else SerialEnv
-    batched = batched_cls(num_envs, create, device=device)
+    if parallel:
+        extra = {} if mp_start_method is None else {"mp_start_method": mp_start_method}
+        batched = ParallelEnv(num_envs, create, device=device, **extra)
+    else:
+        batched = SerialEnv(num_envs, create, device=device)
     transforms = []
     if history_length > 0:
         transforms.append(TransitionHistory(history_length, task.obs_dim, task.action_dim))

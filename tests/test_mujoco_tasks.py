@@ -275,3 +275,11 @@ def test_unwrap_through_wrappers(envs):
     wrapped = gymnasium.wrappers.TimeLimit(get_task("ant").make_gym_env(), 5)
     assert unwrap_mujoco_env(wrapped) is wrapped.unwrapped
     assert get_task("ant").get_physics(wrapped)["mass"] == pytest.approx(1.0)
+
+
+def test_base_env_is_device_less_on_cpu(envs):
+    assert mt.host_device("cpu") is None and mt.host_device(None) is None
+    assert mt.host_device(torch.device("cuda", 0)) == torch.device("cuda", 0)
+    assert envs["halfcheetah"].device is None  # no per-step TensorDict.to on CPU
+    td = envs["halfcheetah"].rollout(2)
+    assert td["next", "observation"].device == torch.device("cpu")

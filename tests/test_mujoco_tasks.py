@@ -283,3 +283,16 @@ def test_base_env_is_device_less_on_cpu(envs):
     assert envs["halfcheetah"].device is None  # no per-step TensorDict.to on CPU
     td = envs["halfcheetah"].rollout(2)
     assert td["next", "observation"].device == torch.device("cpu")
+
+
+def test_guard_truncates_blown_up_mujoco_episode():
+    env = make_env("halfcheetah", regime="extreme", num_envs=1, seed=0, history_length=2)
+    td = env.reset()
+    sim = unwrap_mujoco_env(env._envs[0])
+    sim.data.qvel[:] = 1e12
+    td.set("action", torch.zeros(1, 6))
+    with pytest.warns(RuntimeWarning, match="unstable"):
+        out = env.step(td)
+    assert out["next", "truncated"].all() and out["next", "done"].all()
+    assert torch.isfinite(out["next", "observation"]).all()
+    env.close()

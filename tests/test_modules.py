@@ -103,6 +103,15 @@ def test_shared_input_equals_expanded_input():
     torch.testing.assert_close(mlp(x), mlp(x.expand(3, 10, 6)))
 
 
+@pytest.mark.parametrize("activation", ["swish", "relu", "tanh"])
+def test_no_grad_inplace_activation_path_matches_autograd_path(activation):
+    mlp = EnsembleMLP((3, 2), 4, hidden=(8, 8), activation=activation, ensemble_size=2)
+    obs, ctx = torch.randn(2, 5, 3), torch.randn(2, 1, 2)
+    with torch.no_grad():
+        fast = mlp(obs, ctx)
+    torch.testing.assert_close(fast, mlp(obs, ctx))
+
+
 def test_split_input_first_layer_equals_concatenated_input():
     split = EnsembleMLP((5, 2, 3), 4, hidden=(12, 12), ensemble_size=3)
     whole = EnsembleMLP(10, 4, hidden=(12, 12), ensemble_size=3)

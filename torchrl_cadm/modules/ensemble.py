@@ -16,6 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+#: activations that also have an in-place form, used when no gradient is recorded (planning)
+_INPLACE = {F.silu: lambda x: F.silu(x, inplace=True), F.relu: F.relu_, F.elu: F.elu_}
+
 _ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "swish": F.silu,
     "silu": F.silu,
@@ -199,6 +202,7 @@ class EnsembleMLP(nn.Module):
         self.ensemble_size = int(ensemble_size)
         self.weight_decays = weight_decays
         self.activation = get_activation(activation)
+        self._activation_ = _INPLACE.get(self.activation)
         fan_in = [in_features, *hidden]
         self.layers = nn.ModuleList(
             EnsembleLinear(fi, fo, self.ensemble_size) for fi, fo in zip(fan_in, widths)
@@ -212,8 +216,10 @@ class EnsembleMLP(nn.Module):
         h = self.layers[0](*inputs)
         batch = h.shape[1:-1]
         h = h.reshape(self.ensemble_size, -1, h.shape[-1])  # flatten once; later layers are plain baddbmm
+        # without autograd the activation runs in place on the fresh layer output (no extra full-size tensor)
+        act = self._activation_ if self._activation_ is not None and not h.requires_grad else self.activation
         for layer in self.layers[1:]:
-            h = layer(self.activation(h))
+            h = layer(act(h))
         return h.reshape(self.ensemble_size, *batch, h.shape[-1])
 
     def weight_decay_loss(self) -> torch.Tensor:

@@ -106,7 +106,10 @@ def collect(env, policy, num_episodes: int, seed: int) -> tuple:
     reward = data.get(("next", "reward")).reshape(-1).double()
     uniq, inv = torch.unique(ids, return_inverse=True)
     returns = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, reward)
-    return data.exclude(*_DROP_KEYS), returns
+    data = data.exclude(*_DROP_KEYS)
+    # one dtype across iterations: random one-hot actions come as int64, the planner's as float
+    data.set("action", data.get("action").float())
+    return data, returns
 
 
 def _step_counter(env):

@@ -132,6 +132,11 @@ def test_unstable_fires_without_raising(envs):
     env.physics.data.qvel[:] = 1e12
     env.step(td.set("action", torch.zeros(6)))  # dm_control would raise PhysicsError here
     assert task.unstable(env)
+    env.reset()
+    assert not task.unstable(env)
+    env.physics.data.qvel[:] = 1e12
+    env.step(td.set("action", torch.zeros(6)))
+    assert task.unstable(env)
     env.step(td.set("action", torch.zeros(6)))  # warnings are per step
     assert not task.unstable(env)
     env.physics.data.qpos[0] = np.inf

@@ -228,6 +228,11 @@ def test_unstable_fires_on_blown_up_sim(name, envs):
     sim.data.qvel[:] = 1e12  # MuJoCo warns (and auto-resets) during the next step
     env.step(td.set("action", torch.zeros(task.action_dim)))
     assert task.unstable(env)
+    env.reset()
+    assert not task.unstable(env)
+    sim.data.qvel[:] = 1e12
+    env.step(td.set("action", torch.zeros(task.action_dim)))
+    assert task.unstable(env)
     env.step(td.set("action", torch.zeros(task.action_dim)))  # warnings are per step, no reset needed
     assert not task.unstable(env)
     sim.data.qpos[3] = np.nan  # non-finite state without a step

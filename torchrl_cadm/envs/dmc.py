@@ -108,6 +108,10 @@ class FlatDMControlEnv(DMControlEnv):
         flat = np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in self._obs_keys])
         return ({"observation": flat}, *rest)
 
+    def _reset(self, tensordict=None, **kwargs):
+        self.last_step_warned = False
+        return super()._reset(tensordict, **kwargs)
+
     def _step(self, tensordict):
         physics = self._env.physics
         physics.data.warning.number[:] = 0

@@ -87,6 +87,10 @@ class _CaDMMujocoMixin:
     def state_is_finite(self) -> bool:
         return bool(np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all())
 
+    def reset(self, *, seed=None, options=None):
+        self.last_step_warned = False
+        return super().reset(seed=seed, options=options)
+
 
 class _ForwardVelocityMixin(_CaDMMujocoMixin):
     """Observation ``[x-velocity over the last step, qpos[skipped_qpos:], qvel]``, the velocity 0 at reset."""

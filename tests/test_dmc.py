@@ -1,10 +1,9 @@
 """dm_control tasks: specs, physics round trips, reward formula, seeding, instability, randomization."""
 
-import warnings
-
 import numpy as np
 import pytest
 import torch
+from sim_checks import checked_make_env, final_observation
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_cadm.envs import get_task, make_env, task_names
@@ -59,12 +58,7 @@ def test_physics_round_trip_and_effect(name, envs):
     actions = torch.rand(20, task.action_dim) * 2 - 1
 
     def run(params):
-        task.set_physics(env, params)
-        env.set_seed(5)
-        td = env.reset()
-        for a in actions:
-            td = env.step(td.set("action", a))["next"]
-        return td["observation"]
+        return final_observation(task, env, params, actions, seed=5)
 
     nominal = {"mass": 1.0, "damping": 1.0}
     assert torch.equal(run(nominal), run(nominal))
@@ -152,11 +146,7 @@ def test_from_pixels_rejected():
 @pytest.mark.parametrize("regime", REGIMES)
 @pytest.mark.parametrize("name", TASKS)
 def test_make_env_specs(name, regime):
-    env = make_env(name, regime=regime, num_envs=1, seed=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        check_env_specs(env)
-    env.close()
+    checked_make_env(name, regime).close()
 
 
 @pytest.mark.parametrize("name", TASKS)

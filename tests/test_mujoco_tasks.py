@@ -1,10 +1,9 @@
 """MuJoCo tasks: metadata, physics round trips, reward equality, crippling, instability."""
 
-import warnings
-
 import numpy as np
 import pytest
 import torch
+from sim_checks import checked_make_env, final_observation
 
 from torchrl_cadm.envs import get_task, make_env, task_names
 from torchrl_cadm.envs import mujoco_tasks as mt
@@ -99,12 +98,7 @@ def test_physics_changes_dynamics(name, envs):
     actions = torch.rand(10, task.action_dim) * 2 - 1
 
     def run(params):
-        task.set_physics(env, params)
-        env.set_seed(3)
-        td = env.reset()
-        for a in actions:
-            td = env.step(td.set("action", a))["next"]
-        return td["observation"]
+        return final_observation(task, env, params, actions, seed=3)
 
     nominal = {n: 1.0 for n in task.parameter_names}
     heavy = {n: 1.7 for n in task.parameter_names}
@@ -255,13 +249,8 @@ def test_bad_parameters_raise(envs):
 @pytest.mark.parametrize("regime", REGIMES)
 @pytest.mark.parametrize("name", TASKS)
 def test_make_env_specs(name, regime):
-    from torchrl.envs.utils import check_env_specs
-
-    env = make_env(name, regime=regime, num_envs=1, seed=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        check_env_specs(env)
-        td = env.rollout(5)
+    env = checked_make_env(name, regime)
+    td = env.rollout(5)
     task = get_task(name)
     reward = task.reward(td["observation"], td["action"], td["next", "observation"])
     torch.testing.assert_close(reward, td["next", "reward"].squeeze(-1), rtol=1e-5, atol=1e-5)

@@ -2,20 +2,22 @@
 
 For every task four variants step the same precomputed random actions (resetting at the end of each
 episode), interleaved over ``--repeats`` rounds so that machine noise hits them alike; each variant's
-median wall time is reported:
+median wall time is reported (and the minimum, the least disturbed round, under ``min_us_per_env_step``):
 
 * ``bare``       -- the bare gymnasium env (``task.make_gym_env()``; dm_control: the suite env) in a Python loop;
 * ``torchrl``    -- the bare TorchRL env (``task.make_base_env()``, i.e. ``GymWrapper`` / ``DMControlEnv``);
 * ``single``     -- ``make_single_env``: + ``RandomizePhysics`` + ``InstabilityGuard``;
 * ``make_env``   -- ``make_env(num_envs=1)``: + ``SerialEnv`` + ``TransitionHistory(10)`` + ``StepCounter``
-  + ``InitTracker``.
+  + ``InitTracker``;
+* ``batched``    -- ``make_env(num_envs=--batch)`` stepping ``steps / batch`` batched steps (the per-batch costs
+  of history and step counting are shared), reported as env steps per second.
 
 TorchRL envs are stepped with ``step_and_maybe_reset`` (the collectors' path). One JSON line per task is
 printed (``task``, ``steps_per_s``, ``bare_steps_per_s``, ``overhead`` = time ratio - 1, plus the
 intermediate variants) and everything is written to ``benchmarks/results/env_speed.json`` with run metadata.
 
 Usage:
-    python benchmarks/env_speed.py [--steps 2000] [--repeats 3] [--tasks halfcheetah ant ...] [--profile]
+    python benchmarks/env_speed.py [--steps 2000] [--repeats 3] [--batch 10] [--tasks halfcheetah ant ...] [--profile]
 """
 
 from __future__ import annotations
@@ -71,12 +73,13 @@ def _bare_runner(task, actions: np.ndarray, episode: int):
 
 
 def _torchrl_runner(env, actions: torch.Tensor):
+    """A closure stepping a TorchRL env; ``actions`` is ``[T, *env.action_spec.shape]``."""
     env.set_seed(0)
 
     def run():
         td = env.reset()
         for a in actions:
-            td.set("action", a.expand(env.action_spec.shape))
+            td.set("action", a)
             _, td = env.step_and_maybe_reset(td)
 
     return run
@@ -88,7 +91,7 @@ def _time(fn) -> float:
     return time.perf_counter() - start
 
 
-def bench_task(name: str, steps: int, repeats: int, profile: bool) -> dict:
+def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -> dict:
     task = get_task(name)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1.0, 1.0, size=(steps, task.action_dim)).astype(np.float32)
@@ -98,7 +101,10 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool) -> dict:
         "bare": _bare_runner(task, actions, episode),
         "torchrl": _torchrl_runner(task.make_base_env(), t_actions),
         "single": _torchrl_runner(make_single_env(task, "train"), t_actions),
-        "make_env": _torchrl_runner(make_env(task, "train", num_envs=1, seed=0), t_actions),
+        "make_env": _torchrl_runner(make_env(task, "train", num_envs=1, seed=0), t_actions[:, None]),
+        "batched": _torchrl_runner(
+            make_env(task, "train", num_envs=batch, seed=0), t_actions[: steps // batch * batch].view(-1, batch, task.action_dim)
+        ),
     }
     for run in runners.values():  # warm-up
         _time(run)
@@ -115,7 +121,9 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool) -> dict:
         "torchrl_bare_steps_per_s": round(steps / med["torchrl"], 1),
         "overhead_vs_torchrl_bare": round(med["make_env"] / med["torchrl"] - 1.0, 3),
         "single_env_steps_per_s": round(steps / med["single"], 1),
-        "us_per_step": {k: round(1e6 * v / steps, 1) for k, v in med.items()},
+        f"batched_{batch}_env_steps_per_s": round(steps // batch * batch / med["batched"], 1),
+        "us_per_env_step": {k: round(1e6 * v / steps, 1) for k, v in med.items()},
+        "min_us_per_env_step": {k: round(1e6 * min(v) / steps, 1) for k, v in times.items()},
         "steps": steps,
         "repeats": repeats,
     }
@@ -141,6 +149,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
+    parser.add_argument("--batch", type=int, default=10, help="num_envs of the batched variant")
     parser.add_argument("--profile", action="store_true", help="add a cProfile top list of the make_env loop")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "env_speed.json"))
     args = parser.parse_args(argv)
@@ -152,7 +161,7 @@ def main(argv=None) -> list[dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name in args.tasks:
-            row = bench_task(name, args.steps, args.repeats, args.profile)
+            row = bench_task(name, args.steps, args.repeats, args.profile, args.batch)
             print(json.dumps({k: v for k, v in row.items() if k != "profile_make_env"}), flush=True)
             results.append(row)
     meta = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start)

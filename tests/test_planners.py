@@ -374,3 +374,11 @@ def test_planner_speed_benchmark_smoke(tmp_path):
     assert saved["meta"]["command"].startswith("python ") and saved["meta"]["torch_version"]
     for r in saved["results"]:
         assert r["ms_per_plan"] > 0 and r["rows_per_s"] > 0 and r["ratio_to_floor"] > 0 and r["speedup_vs_torchrl"] > 0
+
+
+def test_done_tracking_skipped_only_for_never_done_tasks():
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.planners.rollout import may_terminate
+
+    assert not may_terminate(get_task("halfcheetah")) and may_terminate(get_task("cartpole"))
+    assert may_terminate(PointMass(1, done_radius=1.0))

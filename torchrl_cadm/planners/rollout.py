@@ -75,6 +75,14 @@ def member_context(context: torch.Tensor | None, ensemble_size: int, batch: int)
     return out[:, :, None, None, :]
 
 
+def may_terminate(task) -> bool:
+    """Whether ``task.done`` can ever be True (False for tasks keeping the never-done default of ``Task``)."""
+    done = getattr(type(task), "done", None)
+    if done is None:
+        return False
+    return not (done.__module__ == "torchrl_cadm.envs.base" and done.__qualname__ == "Task.done")
+
+
 def _redraw_members(x: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
     """Permute the particles of ``x [E, B, N, J, *f]`` with ``perm [B, N, P]`` (TS-1 re-draw)."""
     e, b, n, j = x.shape[:4]
@@ -134,18 +142,22 @@ def imagined_returns(
     if propagation == "ts_1" and model_state is not None:
         raise ValueError("propagation 'ts_1' needs a stateless model; use 'ts_inf' for stateful models")
     total = torch.zeros(rows, dtype=obs.dtype, device=obs.device)
-    alive = torch.ones(rows, dtype=torch.bool, device=obs.device)
+    ended = torch.zeros(rows, dtype=torch.bool, device=obs.device) if may_terminate(task) else None
+    steps = actions.movedim(2, 0)[:, None, :, :, None, :]  # [H, 1, B, N, 1, A] view
     for t in range(h):
         if propagation == "ts_1" and e > 1:
             perm = torch.rand(b, n, num_particles, device=obs.device, generator=generator).argsort(-1)
             state_obs = _redraw_members(state_obs, perm)
-            both = _redraw_members(torch.stack([total, alive.to(total.dtype)], -1), perm)
-            total, alive = both[..., 0], both[..., 1].bool()
-        act = actions[None, :, :, t, None, :].expand(*rows, actions.shape[-1])
+            total = _redraw_members(total.unsqueeze(-1), perm).squeeze(-1)
+            if ended is not None:
+                ended = _redraw_members(ended.unsqueeze(-1), perm).squeeze(-1)
+        act = steps[t].expand(*rows, actions.shape[-1])
         next_obs, model_state = model_api.rollout_step(model, state_obs, act, context, model_state, sample=sample)
         reward = task.reward(state_obs, act, next_obs)
-        total = total + torch.where(alive, reward, torch.zeros_like(reward))
-        alive = alive & ~task.done(next_obs)
+        if ended is not None:
+            reward = reward.masked_fill(ended, 0.0)
+            ended = ended | task.done(next_obs)
+        total.add_(reward)
         state_obs = next_obs
     returns = total.mean(dim=(0, 3))
     return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -float("inf")))

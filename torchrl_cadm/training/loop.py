@@ -52,7 +52,10 @@ def seed_everything(seed: int) -> None:
 
 
 def _resume_config(cfg: Mapping) -> dict:
-    saved = rd.load_config(str(cfg["resume"]))
+    try:
+        saved = rd.load_config(str(cfg["resume"]))
+    except FileNotFoundError as err:
+        raise ValueError(f"resume={cfg['resume']!r} is not a run directory ({err})") from None
     for path in _RESUMABLE:
         value = cfg
         for key in path:
@@ -199,8 +202,9 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
 
     start = time.time()
     cfg = dict(cfg or {})
-    cfg = _resume_config(cfg) if cfg.get("resume") else resolve_config(cfg)
-    run_dir = rd.make_run_dir(cfg)
+    resuming = bool(cfg.get("resume"))
+    cfg = _resume_config(cfg) if resuming else resolve_config(cfg)
+    run_dir = rd.make_run_dir(cfg, reuse=resuming)
     rd.save_config(run_dir, cfg)
     p, m = cfg["protocol"], cfg["model"]
     departures = paper_departures(cfg)

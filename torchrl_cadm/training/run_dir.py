@@ -35,12 +35,17 @@ RESULTS_NAME = "results.json"
 CURVE_NAME = "learning_curve.png"
 
 
-def make_run_dir(cfg: Mapping, root: str = "runs") -> str:
+def make_run_dir(cfg: Mapping, root: str = "runs", *, reuse: bool = False) -> str:
     """Create the run directory: ``cfg["run_dir"]`` if set, else ``<root>/<method>-<task>-<preset>-s<seed>-<time>``.
 
-    A name already taken gets a ``-1``, ``-2``... suffix, so parallel or multirun jobs never share one.
+    A name already taken gets a ``-1``, ``-2``... suffix, so parallel or multirun jobs never share one;
+    ``reuse=True`` (resuming) returns the existing ``cfg["run_dir"]`` itself.
     """
     base = cfg.get("run_dir")
+    if reuse:
+        if not base or not os.path.isdir(base):
+            raise ValueError(f"cannot reuse run directory {base!r}: it does not exist")
+        return os.path.abspath(base)
     if not base:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         base = os.path.join(root, f"{cfg['method']}-{cfg['task']}-{cfg['preset']}-s{cfg['seed']}-{stamp}")

@@ -1,0 +1,192 @@
+"""Recipes end to end on the tiny preset: every method runs, resume continues a killed run exactly, the same
+seed gives the same returns, and bad config values fail before any work."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_cadm.training import DEFAULTS, method_names, resolve_config, train
+from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ("cadm_pets", "cadm_vanilla", "pets", "vanilla_dm", "stacked_dm")
+
+
+def tiny(tmp_path, name="run", **over):
+    cfg = {"task": "pendulum", "method": "cadm_vanilla", "preset": "tiny", "progress": False, "threads": 1,
+           "run_dir": str(tmp_path / name)}
+    cfg.update(over)
+    return cfg
+
+
+def eval_means(results):
+    return [{r: v["mean"] for r, v in h["eval"].items()} for h in results["iterations"]]
+
+
+@pytest.mark.parametrize("method", RECIPES)
+def test_every_recipe_runs_end_to_end(tmp_path, method):
+    task = "cartpole" if method in ("pets", "stacked_dm") else "pendulum"
+    out = train(tiny(tmp_path, method=method, task=task), verbose=False)
+    run = tmp_path / "run"
+    assert out["status"] == "complete" and len(out["iterations"]) == 2
+    assert out["iterations"][0]["random_actions"] and not out["iterations"][1]["random_actions"]
+    on_disk = json.loads((run / "results.json").read_text())
+    assert on_disk["summary"] == out["summary"]
+    for key in ("command", "git_commit", "date", "platform", "cpu_count", "torch_version", "wall_time_s"):
+        assert key in on_disk["metadata"]
+    assert not on_disk["paper_protocol"] and on_disk["protocol_departures"]
+    # per regime and per corner: train has 1 corner, moderate 2, one episode each
+    ev = out["iterations"][-1]["eval"]
+    assert [len(ev[r]["corners"]) for r in ("train", "moderate")] == [1, 2]
+    assert all(len(c["returns"]) == 1 for c in ev["moderate"]["corners"])
+    assert (run / "learning_curve.png").stat().st_size > 0
+    assert (run / "config.yaml").exists()
+    scalars = run / "logs" / "scalars"
+    assert (scalars / "eval" / "moderate" / "return.csv").exists() or any(scalars.rglob("*return*.csv"))
+    fit = out["iterations"][-1]["fit"]
+    assert len(fit["train_loss"]) == 1 and all(map(torch.isfinite, torch.tensor(fit["train_loss"])))
+
+
+def test_frames_and_episodes_per_iteration(tmp_path):
+    out = train(tiny(tmp_path, protocol={"episodes_per_iteration": 2, "num_envs": 2, "iterations": 2}),
+                verbose=False)
+    steps = out["config"]["protocol"]["max_episode_steps"]
+    assert [h["frames"] for h in out["iterations"]] == [2 * steps, 4 * steps]  # pendulum never ends early
+    assert all(len(h["collect_return"]["returns"]) == 2 for h in out["iterations"])
+
+
+def test_same_seed_same_returns(tmp_path):
+    a = train(tiny(tmp_path, "a"), verbose=False)
+    b = train(tiny(tmp_path, "b"), verbose=False)
+    c = train(tiny(tmp_path, "c", seed=1), verbose=False)
+    assert eval_means(a) == eval_means(b)
+    assert [h["collect_return"] for h in a["iterations"]] == [h["collect_return"] for h in b["iterations"]]
+    assert [h["collect_return"] for h in a["iterations"]] != [h["collect_return"] for h in c["iterations"]]
+
+
+def test_ctrl_c_saves_and_resume_continues_exactly(tmp_path):
+    full = train(tiny(tmp_path, "full", protocol={"iterations": 3}), verbose=False)
+
+    def interrupt(record):
+        if record["iteration"] == 0:
+            raise KeyboardInterrupt
+
+    cut = train(tiny(tmp_path, "cut", protocol={"iterations": 3}), hooks=[interrupt], verbose=False)
+    assert cut["status"] == "interrupted" and len(cut["iterations"]) == 1
+    assert load_checkpoint(tmp_path / "cut" / CHECKPOINT_NAME)["iteration"] == 0
+    resumed = train({"resume": str(tmp_path / "cut"), "progress": False}, verbose=False)
+    assert resumed["status"] == "complete" and load_checkpoint(tmp_path / "cut" / CHECKPOINT_NAME)["iteration"] == 2
+    assert sorted(os.listdir(tmp_path)) == ["cut", "full"]  # resumed in place
+    assert resumed["config"] == {**full["config"], "run_dir": resumed["config"]["run_dir"]}
+    assert eval_means(resumed) == eval_means(full)
+    assert [h["fit"]["train_loss"] for h in resumed["iterations"]] == [h["fit"]["train_loss"] for h in
+                                                                       full["iterations"]]
+
+
+def test_killed_process_resumes_from_last_checkpoint(tmp_path):
+    run = tmp_path / "killed"
+    cfg = tiny(tmp_path, "killed")
+    code = ("import os, sys; from torchrl_cadm.training import train; "
+            f"train({cfg!r}, verbose=False, hooks=[lambda r: os._exit(9)])")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 9, proc.stderr[-2000:]
+    assert load_checkpoint(run / CHECKPOINT_NAME)["iteration"] == 0
+    assert not list(run.glob(".tmp-*"))  # no half-written files left behind
+    resumed = train({"resume": str(run), "progress": False}, verbose=False)
+    assert [h["iteration"] for h in resumed["iterations"]] == [0, 1]
+    assert load_checkpoint(run / CHECKPOINT_NAME)["iteration"] == 1
+
+
+def test_resume_may_extend_iterations_but_not_change_the_method(tmp_path):
+    first = train(tiny(tmp_path, "ext", protocol={"iterations": 1}), verbose=False)
+    assert len(first["iterations"]) == 1
+    more = train({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2}, "method": "pets",
+                  "progress": False}, verbose=False)
+    assert more["method"] == "cadm_vanilla" and len(more["iterations"]) == 2
+
+
+@pytest.mark.parametrize("over, message", [
+    ({"task": "cartpol"}, "valid tasks: "),
+    ({"method": "cadm"}, "valid methods: "),
+    ({"preset": "fast"}, "valid presets: paper, cpu, tiny"),
+    ({"protocol": {"episodes_per_iteration": -1}}, "protocol.episodes_per_iteration must be an integer >= 1"),
+    ({"protocol": {"eval_episodes_per_corner": -2}}, "eval_episodes_per_corner must be an integer >= 0"),
+    ({"model": {"history_length": 25}}, "model.history_length (25) is larger than the episode"),
+    ({"model": {"future_length": 500}, "protocol": {"max_episode_steps": None}}, "larger than the episode"),
+    ({"protocol": {"eval_regimes": ["train", "hard"]}}, "moderate, extreme"),
+    ({"planner": {"type": "cem"}, "task": "cartpole"}, "use 'rs'"),
+    ({"planner": {"type": "mppi"}}, "valid types: auto, rs, cem"),
+    ({"planner": {"particles": 3}, "method": "pets"}, "multiple of model.ensemble_size"),
+    ({"protocol": {"lr": 0}}, "protocol.lr must be > 0"),
+    ({"logger": "mlflow"}, "valid loggers: csv, tensorboard, wandb, none"),
+    ({"device": "tpu9"}, "not a torch device"),
+    ({"protocol": {"epochz": 3}}, "valid keys in protocol"),
+    ({"colour": "red"}, "unknown config key 'colour'"),
+    ({"resume": "/nonexistent/run"}, "is not a run directory"),
+])
+def test_bad_config_fails_fast_with_clear_message(tmp_path, over, message):
+    cfg = tiny(tmp_path)
+    for key, value in over.items():
+        cfg[key] = {**cfg.get(key, {}), **value} if isinstance(value, dict) else value
+    start = time.time()
+    with pytest.raises(ValueError) as err:
+        train(cfg, verbose=False)
+    assert message in str(err.value)
+    assert not (tmp_path / "run").exists()  # nothing was made
+    assert time.time() - start < 5
+
+
+def test_presets_paper_protocol_values():
+    classic = resolve_config({"task": "cartpole", "method": "cadm_pets", "preset": "paper"})
+    mujoco = resolve_config({"task": "halfcheetah", "method": "pets", "preset": "paper"})
+    for cfg in (classic, mujoco):
+        p = cfg["protocol"]
+        assert (p["iterations"], p["episodes_per_iteration"], p["epochs"], p["batch_size"], p["lr"]) == (
+            20, 10, 5, 256, 1e-3)
+        assert p["random_first_iteration"] and p["eval_every"] == 1 and p["eval_episodes_per_corner"] == 10
+        assert cfg["planner"]["horizon"] == 30 and cfg["planner"]["particles"] == 20
+        assert cfg["model"]["ensemble_size"] == 5 and cfg["model"]["probabilistic"]
+    assert (classic["planner"]["type"], classic["planner"]["candidates"]) == ("rs", 1000)
+    assert (mujoco["planner"]["type"], mujoco["planner"]["candidates"]) == ("cem", 200)
+    vanilla = resolve_config({"task": "pendulum", "method": "cadm_vanilla", "preset": "paper"})
+    assert vanilla["planner"]["particles"] == 1 and vanilla["model"]["ensemble_size"] == 1
+    assert vanilla["model"]["history_length"] == vanilla["model"]["future_length"] == 10
+    assert vanilla["model"]["beta"] == 0.5 and vanilla["model"]["context_dim"] == 10
+
+
+def test_user_values_override_presets():
+    cfg = resolve_config({"preset": "paper", "planner": {"candidates": 7, "elites": 3}, "model": {"hidden": [8]}})
+    assert cfg["planner"]["candidates"] == 7 and cfg["model"]["hidden"] == [8]
+    assert cfg["protocol"]["iterations"] == 20
+
+
+def test_hydra_configs_match_the_schema_and_compose():
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        for method in RECIPES:
+            cfg = OmegaConf.to_container(compose(config_name=method, overrides=["seed=3", "planner.horizon=4"]))
+            assert cfg["method"] == method and cfg["seed"] == 3
+            assert set(cfg) == set(DEFAULTS)
+            for group in ("protocol", "model", "planner"):
+                assert set(cfg[group]) == set(DEFAULTS[group]), group
+            assert resolve_config(cfg)["planner"]["horizon"] == 4
+    assert set(RECIPES) <= set(method_names())
+    for method in RECIPES:
+        assert (ROOT / "recipes" / f"{method}.py").exists()
+
+
+def test_cli_reports_bad_value_without_traceback():
+    proc = subprocess.run([sys.executable, "recipes/pets.py", "protocol.episodes_per_iteration=-1"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "config error: protocol.episodes_per_iteration must be an integer >= 1" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -170,19 +170,26 @@ def test_forward_primer_and_bad_arguments(trained):
         ReBALLoss(model)(td)
 
 
-def test_tracker_in_a_real_env_rollout_with_the_package_planner():
+def _pendulum_policy(history_length, seed):
+    """A small ReBAL model on Pendulum: ``(model, env with the primer, TensorDictSequential(tracker, planner))``."""
     from tensordict.nn import TensorDictSequential
 
     from torchrl_cadm.envs import get_task, make_env
     from torchrl_cadm.planners import DynamicsModelEnv, RandomShootingPlanner
 
     task = get_task("pendulum")
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     model = ReBALDynamics(task, hidden_size=8)
     tracker = ReBALStateTracker(model)
-    env = make_env(task, num_envs=2, seed=0, history_length=2).append_transform(tracker.make_tensordict_primer())
-    planner = RandomShootingPlanner(DynamicsModelEnv(model, task), planning_horizon=3, num_candidates=16, seed=0)
-    td = env.rollout(5, TensorDictSequential(tracker, planner))
+    env = make_env(task, num_envs=2, seed=0, history_length=history_length)
+    env = env.append_transform(tracker.make_tensordict_primer())
+    planner = RandomShootingPlanner(DynamicsModelEnv(model, task), planning_horizon=2, num_candidates=8, seed=0)
+    return model, env, TensorDictSequential(tracker, planner)
+
+
+def test_tracker_in_a_real_env_rollout_with_the_package_planner():
+    model, env, policy = _pendulum_policy(history_length=2, seed=0)
+    td = env.rollout(5, policy)
     with torch.no_grad():
         _, (h, c) = model.sequence_output(td["observation"][:, :4], td["action"][:, :4])
     torch.testing.assert_close(td["rebal", "h"][:, 4], h, rtol=1e-5, atol=1e-6)
@@ -191,19 +198,10 @@ def test_tracker_in_a_real_env_rollout_with_the_package_planner():
 
 
 def test_state_survives_a_torchrl_collector_across_batches():
-    from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
 
-    from torchrl_cadm.envs import get_task, make_env
-    from torchrl_cadm.planners import DynamicsModelEnv, RandomShootingPlanner
-
-    task = get_task("pendulum")
-    torch.manual_seed(1)
-    model = ReBALDynamics(task, hidden_size=8)
-    tracker = ReBALStateTracker(model)
-    env = make_env(task, num_envs=2, seed=0, history_length=1).append_transform(tracker.make_tensordict_primer())
-    planner = RandomShootingPlanner(DynamicsModelEnv(model, task), planning_horizon=2, num_candidates=8, seed=0)
-    collector = Collector(env, TensorDictSequential(tracker, planner), frames_per_batch=8, total_frames=16)
+    model, env, policy = _pendulum_policy(history_length=1, seed=1)
+    collector = Collector(env, policy, frames_per_batch=8, total_frames=16)
     batches = [b.clone() for b in collector]
     collector.shutdown()
     traj = torch.cat(batches, 1)  # [2, 8]: one episode per env, split over two batches

@@ -29,7 +29,7 @@ from torch import nn
 from torchrl_cadm.modules._keys import KeyedModule
 from torchrl_cadm.modules.normalizer import Normalizer
 
-__all__ = ["GrBALDynamics", "GrBALHistoryPacker", "pack_history", "reconstruct_transitions", "ACTIVATIONS"]
+__all__ = ["GrBALDynamics", "GrBALHistoryPacker", "HistoryContextModule", "pack_history", "reconstruct_transitions", "ACTIVATIONS"]
 
 ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "swish": nn.functional.silu}
 
@@ -406,7 +406,39 @@ class GrBALDynamics(KeyedModule):
         return tensordict
 
 
-class GrBALHistoryPacker(KeyedModule):
+class HistoryContextModule(KeyedModule):
+    """Base of the modules placed before a planner that read ``s_t`` and the env history and write ``"context"``.
+
+    Subclasses implement ``_setup(model)`` (called before the keys are set) and ``forward``.
+
+    Args:
+        model: the dynamics model the context is for.
+
+    Keyword Args:
+        observation_key, delta_key, action_key, mask_key, context_key: TensorDict keys (defaults: the contract's).
+    """
+
+    def __init__(
+        self,
+        model,
+        *,
+        observation_key: NestedKey = "observation",
+        delta_key: NestedKey = ("history", "observation_delta"),
+        action_key: NestedKey = ("history", "action"),
+        mask_key: NestedKey = ("history", "mask"),
+        context_key: NestedKey = "context",
+    ):
+        super().__init__()
+        self._setup(model)
+        self._init_keys(
+            observation=observation_key, delta=delta_key, action=action_key, mask=mask_key, context=context_key
+        )
+
+    def _setup(self, model) -> None:
+        raise NotImplementedError
+
+
+class GrBALHistoryPacker(HistoryContextModule):
     """Writes GrBAL's ``"context"``: the current observation and the env history packed into one vector.
 
     Place it before the planner (``TensorDictSequential(packer, planner)``), where a CaDM recipe puts
@@ -427,21 +459,8 @@ class GrBALHistoryPacker(KeyedModule):
         torch.Size([2, 23])
     """
 
-    def __init__(
-        self,
-        model: GrBALDynamics,
-        *,
-        observation_key: NestedKey = "observation",
-        delta_key: NestedKey = ("history", "observation_delta"),
-        action_key: NestedKey = ("history", "action"),
-        mask_key: NestedKey = ("history", "mask"),
-        context_key: NestedKey = "context",
-    ):
-        super().__init__()
+    def _setup(self, model: GrBALDynamics) -> None:
         self.history_length, self.obs_dim, self.action_dim = model.history_length, model.obs_dim, model.action_dim
-        self._init_keys(
-            observation=observation_key, delta=delta_key, action=action_key, mask=mask_key, context=context_key
-        )
 
     def _key_lists(self):
         k = self._keys

@@ -21,6 +21,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from torchrl_cadm.modules._keys import KeyedModule
+from torchrl_cadm.modules.grbal import HistoryContextModule
 from torchrl_cadm.modules.normalizer import Normalizer
 
 __all__ = ["ReBALDynamics", "ReBALStateTracker"]
@@ -187,7 +188,7 @@ class ReBALDynamics(KeyedModule):
         return tensordict
 
 
-class ReBALStateTracker(KeyedModule):
+class ReBALStateTracker(HistoryContextModule):
     """Carries ReBAL's hidden state along the real trajectory, one LSTM step per env step.
 
     At step ``t`` it reads ``H_{t-1}`` from the recurrent keys (zeros if absent) and the newest real
@@ -215,21 +216,8 @@ class ReBALStateTracker(KeyedModule):
         (torch.Size([2, 3, 8]), torch.Size([2, 3, 16]))
     """
 
-    def __init__(
-        self,
-        model: ReBALDynamics,
-        *,
-        observation_key: NestedKey = "observation",
-        delta_key: NestedKey = ("history", "observation_delta"),
-        action_key: NestedKey = ("history", "action"),
-        mask_key: NestedKey = ("history", "mask"),
-        context_key: NestedKey = "context",
-    ):
-        super().__init__()
+    def _setup(self, model: ReBALDynamics) -> None:
         self.model = model
-        self._init_keys(
-            observation=observation_key, delta=delta_key, action=action_key, mask=mask_key, context=context_key
-        )
 
     def _key_lists(self):
         k, m = self._keys, self.model._keys

@@ -190,3 +190,52 @@ def test_cli_reports_bad_value_without_traceback():
     assert proc.returncode == 2
     assert "config error: protocol.episodes_per_iteration must be an integer >= 1" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+REFERENCE = ROOT.parent / "shared" / "reference" / "cadm2020.json"
+
+
+@pytest.mark.skipif(not REFERENCE.exists(), reason="shared/reference is not beside the checkout")
+def test_published_table_matches_reference():
+    from torchrl_cadm.training.published import TABLE1
+
+    ref = json.loads(REFERENCE.read_text())["published_results"]["table1_model_based"]
+    assert {t: {m: {r: list(v) for r, v in rows.items()} for m, rows in methods.items()}
+            for t, methods in TABLE1.items()} == ref
+
+
+def _load_table1():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("table1", ROOT / "benchmarks" / "table1.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _fake_run(path, method, label, seed, train_returns, moderate):
+    iterations = [{"iteration": i, "eval": {"train": {"mean": t, "std": 0.0}, "moderate": {"mean": m, "std": 0.0}}}
+                  for i, (t, m) in enumerate(zip(train_returns, moderate))]
+    from torchrl_cadm.training.report import summarize_run
+
+    run = {"method": method, "method_label": label, "task": "pendulum", "seed": seed, "preset": "cpu",
+           "status": "complete", "metadata": {"wall_time_s": 1.0}, "protocol_departures": ["protocol.iterations=2"],
+           "iterations": iterations, "summary": summarize_run(iterations)}
+    path.write_text(json.dumps(run))
+
+
+def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
+    table1 = _load_table1()
+    # best iteration = highest train return: seed 0 -> it 1 (moderate -500), seed 1 -> it 0 (moderate -700)
+    _fake_run(tmp_path / "a.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-900, -300], [-800, -500])
+    _fake_run(tmp_path / "b.json", "cadm_vanilla", "Vanilla + CaDM", 1, [-200, -400], [-700, -100])
+    (tmp_path / "unrelated.json").write_text("{\"x\": 1}")
+    out = table1.main([str(tmp_path), "--out", str(tmp_path / "t1")])
+    cell = out["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]
+    assert (cell["mean"], cell["std"], cell["n"]) == (-600.0, 100.0, 2)
+    assert cell["paper"] == [-593.7, 48.6]
+    final = table1.main([str(tmp_path), "--select", "final", "--out", str(tmp_path / "t2")])
+    assert final["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["mean"] == -300.0
+    md = (tmp_path / "t1.md").read_text()
+    assert "-600.0 +- 100.0 (n=2) [-593.7 +- 48.6]" in md and "not the paper's" in md
+    assert json.loads((tmp_path / "t1.json").read_text())["metadata"]["command"].startswith("python ")

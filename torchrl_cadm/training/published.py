@@ -1,0 +1,67 @@
+"""The paper's published Table 1 (model-based rows): mean and std of the average return over 5 runs.
+
+Package data, so nothing reads ``shared/`` at run time; ``tests/test_recipes.py`` checks it against
+``shared/reference/cadm2020.json`` number by number. Keys: task, then the method's Table 1 label
+(:attr:`~torchrl_cadm.training.methods.MethodSpec.label`), then regime -> ``(mean, std)``.
+
+Example:
+    >>> TABLE1["pendulum"]["Vanilla + CaDM"]["moderate"]
+    (-593.7, 48.6)
+"""
+
+TABLE1: dict[str, dict[str, dict[str, tuple[float, float]]]] = {'cartpole': {'Vanilla DM': {'train': (176.6, 10.2), 'moderate': (124.7, 8.1), 'extreme': (105.9, 3.7)},
+              'Stacked DM': {'train': (176.9, 6.3), 'moderate': (131.9, 6.0), 'extreme': (106.6, 11.0)},
+              'GrBAL': {'train': (118.1, 40.2), 'moderate': (87.5, 35.1), 'extreme': (81.6, 21.3)},
+              'ReBAL': {'train': (105.7, 45.8), 'moderate': (48.4, 34.5), 'extreme': (54.3, 37.0)},
+              'PE-TS': {'train': (194.3, 4.1), 'moderate': (171.3, 18.5), 'extreme': (142.9, 23.6)},
+              'Vanilla + CaDM': {'train': (185.7, 7.7), 'moderate': (154.3, 13.2), 'extreme': (118.6, 6.6)},
+              'PE-TS + CaDM': {'train': (196.1, 4.8), 'moderate': (187.3, 11.2), 'extreme': (149.4, 26.2)}},
+ 'pendulum': {'Vanilla DM': {'train': (-419.2, 95.1), 'moderate': (-928.4, 56.8), 'extreme': (-1170.6, 51.3)},
+              'Stacked DM': {'train': (-1158.7, 124.7), 'moderate': (-1308.0, 49.6), 'extreme': (-1288.3, 65.3)},
+              'GrBAL': {'train': (-726.8, 322.6), 'moderate': (-1027.7, 68.1), 'extreme': (-1048.1, 111.8)},
+              'ReBAL': {'train': (-460.4, 74.5), 'moderate': (-860.8, 140.3), 'extreme': (-1026.4, 51.5)},
+              'PE-TS': {'train': (-577.2, 198.1), 'moderate': (-985.7, 64.2), 'extreme': (-1221.1, 31.0)},
+              'Vanilla + CaDM': {'train': (-415.2, 60.4), 'moderate': (-593.7, 48.6), 'extreme': (-967.9, 83.5)},
+              'PE-TS + CaDM': {'train': (-537.0, 114.6), 'moderate': (-705.5, 41.7), 'extreme': (-1098.4, 47.1)}},
+ 'halfcheetah': {'Vanilla DM': {'train': (1560.7, 453.1), 'moderate': (1026.7, 164.7), 'extreme': (686.7, 189.4)},
+                 'Stacked DM': {'train': (1301.4, 310.5), 'moderate': (761.1, 236.6), 'extreme': (661.5, 220.5)},
+                 'GrBAL': {'train': (117.0, 88.7), 'moderate': (-43.7, 106.9), 'extreme': (-94.5, 141.3)},
+                 'ReBAL': {'train': (1086.7, 90.0), 'moderate': (657.5, 184.9), 'extreme': (396.6, 188.5)},
+                 'PE-TS': {'train': (4347.1, 300.9), 'moderate': (2019.6, 274.8), 'extreme': (1422.3, 162.8)},
+                 'Vanilla + CaDM': {'train': (3536.5, 641.7),
+                                    'moderate': (1556.1, 260.6),
+                                    'extreme': (1264.5, 228.7)},
+                 'PE-TS + CaDM': {'train': (8264.0, 1374.0),
+                                  'moderate': (7087.2, 1495.6),
+                                  'extreme': (4661.8, 783.9)}},
+ 'ant': {'Vanilla DM': {'train': (646.4, 89.0), 'moderate': (520.0, 97.6), 'extreme': (385.8, 85.2)},
+         'Stacked DM': {'train': (492.3, 68.7), 'moderate': (417.1, 46.8), 'extreme': (338.9, 51.5)},
+         'GrBAL': {'train': (55.0, 10.0), 'moderate': (46.5, 6.5), 'extreme': (42.9, 3.8)},
+         'ReBAL': {'train': (100.1, 12.3), 'moderate': (73.1, 15.5), 'extreme': (53.0, 17.2)},
+         'PE-TS': {'train': (1183.3, 51.1), 'moderate': (1075.1, 103.6), 'extreme': (856.6, 66.5)},
+         'Vanilla + CaDM': {'train': (1851.0, 113.7), 'moderate': (1315.7, 45.5), 'extreme': (821.4, 113.5)},
+         'PE-TS + CaDM': {'train': (2848.4, 61.9), 'moderate': (2121.0, 60.4), 'extreme': (1200.7, 21.8)}},
+ 'crippled_halfcheetah': {'Vanilla DM': {'train': (1005.1, 429.0),
+                                         'moderate': (870.0, 308.0),
+                                         'extreme': (577.3, 76.5)},
+                          'Stacked DM': {'train': (630.6, 211.3),
+                                         'moderate': (545.1, 289.8),
+                                         'extreme': (417.9, 145.8)},
+                          'GrBAL': {'train': (151.9, 122.7), 'moderate': (-9.2, 17.1), 'extreme': (16.6, 23.0)},
+                          'ReBAL': {'train': (701.7, 119.7), 'moderate': (904.5, 90.7), 'extreme': (833.0, 118.0)},
+                          'PE-TS': {'train': (1846.8, 380.7), 'moderate': (1916.5, 328.2), 'extreme': (1227.6, 35.2)},
+                          'Vanilla + CaDM': {'train': (2435.1, 880.4),
+                                             'moderate': (1375.3, 290.6),
+                                             'extreme': (966.9, 89.4)},
+                          'PE-TS + CaDM': {'train': (3294.9, 733.9),
+                                           'moderate': (2618.7, 647.1),
+                                           'extreme': (1294.2, 214.9)}},
+ 'slim_humanoid': {'Vanilla DM': {'train': (1119.8, 317.6), 'moderate': (1004.4, 798.2), 'extreme': (1155.5, 556.9)},
+                   'Stacked DM': {'train': (1057.4, 547.5), 'moderate': (876.2, 1005.2), 'extreme': (651.8, 449.9)},
+                   'GrBAL': {'train': (-62.6, 233.1), 'moderate': (-562.8, 253.5), 'extreme': (-398.6, 177.2)},
+                   'ReBAL': {'train': (1205.8, 546.8), 'moderate': (85.8, 388.9), 'extreme': (108.7, 357.6)},
+                   'PE-TS': {'train': (1339.6, 524.0), 'moderate': (758.6, 528.8), 'extreme': (810.4, 363.4)},
+                   'Vanilla + CaDM': {'train': (1758.2, 459.1),
+                                      'moderate': (1228.9, 374.0),
+                                      'extreme': (1487.9, 339.0)},
+                   'PE-TS + CaDM': {'train': (1371.9, 400.0), 'moderate': (903.7, 343.9), 'extreme': (814.5, 274.8)}}}

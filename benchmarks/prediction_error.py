@@ -10,8 +10,9 @@ Writes ``benchmarks/results/prediction_error.json`` (per task, method and regime
 error, plus per-episode errors with their physics, the fit curves and the run metadata) and
 ``benchmarks/results/prediction_error_<task>.png`` (error against mass, the paper's Figure 4b).
 
-Run: ``python benchmarks/prediction_error.py`` (defaults sized for ~10 min on 2 loaded cores);
-``--quick`` for a smoke run.
+Run: ``python benchmarks/prediction_error.py`` (defaults sized for ~15 min on 2 loaded cores), or one
+process per task (``--tasks pendulum`` / ``--tasks halfcheetah``: each merges its entry into the same file);
+``--quick --out /tmp/x.json`` for a smoke run.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ from torchrl_cadm.training.fit import fit_model, one_step_prediction_error  # no
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 REGIMES = ("train", "moderate", "extreme")
 METHODS = ("vanilla_dm", "vanilla_cadm")
+#: (epochs, waves of train episodes) per task, sized for ~15 min on a shared 2-core CPU
+DEFAULTS = {"pendulum": (10, 3), "halfcheetah": (4, 1)}
 KEEP = ("observation", "action", ("next", "observation"), ("history", "observation_delta"), ("history", "action"),
         ("history", "mask"))  # fmt: skip
 
@@ -64,8 +67,9 @@ def build(method: str, task_name: str, history: int, hidden: tuple[int, ...]) ->
     task = get_task(task_name)
     if method == "vanilla_dm":
         return CaDMLoss(CaDMWorldModel(task, hidden=hidden), mode="future")
-    encoder = ContextEncoder(task.obs_dim, task.action_dim, history, context_dim=10)
     forward = CaDMWorldModel(task, context_dim=10, hidden=hidden)
+    encoder = ContextEncoder(task.obs_dim, task.action_dim, history, context_dim=10,
+                             action_normalizer=forward.action_normalizer)  # fmt: skip
     return CaDMLoss(forward, encoder, BackwardModel.from_forward(forward), beta=0.5, mode="future_backward")
 
 
@@ -107,7 +111,7 @@ def plot(task_name: str, episodes: dict, train_range: tuple[float, float], path:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="+", default=["pendulum", "halfcheetah"])
-    parser.add_argument("--epochs", type=int, default=None, help="default: 40 pendulum, 12 halfcheetah")
+    parser.add_argument("--epochs", type=int, default=None, help="default: 10 pendulum, 4 halfcheetah")
     parser.add_argument("--train-envs", type=int, default=10)
     parser.add_argument("--train-waves", type=int, default=None, help="default: 3 pendulum, 1 halfcheetah")
     parser.add_argument("--test-envs", type=int, default=10)
@@ -122,64 +126,73 @@ def main(argv=None):
     args = parser.parse_args(argv)
     start = time.time()
     torch.set_num_threads(args.threads)
-    defaults = {"pendulum": (40, 3), "halfcheetah": (12, 1)}
-    summary, episodes_all, fits, config = {}, {}, {}, {}
+    command = sys.argv if argv is None else ["benchmarks/prediction_error.py", *argv]
     for task_name in args.tasks:
-        task = get_task(task_name)
-        epochs, waves = defaults.get(task_name, (10, 1))
-        epochs = args.epochs if args.epochs is not None else epochs
-        waves = args.train_waves if args.train_waves is not None else waves
-        train_steps, test_steps, hidden = task.episode_length, args.test_steps, tuple(args.hidden)
-        if args.quick:
-            epochs, waves, train_steps, test_steps, hidden = 1, 1, min(100, train_steps), 50, (32, 32)
-        t0 = time.time()
-        train = collect(task_name, "train", args.train_envs, waves, train_steps, args.seed, args.history)
-        tests = {
-            regime: collect(task_name, regime, args.test_envs, 1, test_steps, args.seed + 1000 + i, args.history,
-                            first_id=10**6)  # fmt: skip
-            for i, regime in enumerate(REGIMES)
-        }
-        collect_s = time.time() - t0
-        config[task_name] = {"epochs": epochs, "train_transitions": len(train), "train_episodes": args.train_envs * waves,
-                             "test_transitions_per_regime": len(tests["train"]), "hidden": list(hidden),
-                             "history_length": args.history, "segment_length": args.history,
-                             "batch_size": args.batch_size, "collect_s": round(collect_s, 1)}  # fmt: skip
-        summary[task_name], episodes_all[task_name], fits[task_name] = {}, {}, {}
-        for method in METHODS:
-            torch.manual_seed(args.seed)
-            loss = build(method, task_name, args.history, hidden)
-            t1 = time.time()
-            fit = fit_model(loss, train, epochs=epochs, batch_size=args.batch_size, segment_length=args.history,
-                            seed=args.seed)  # fmt: skip
-            fits[task_name][method] = {"train_loss": fit.train_loss, "valid_loss": fit.valid_loss,
-                                       "fit_s": round(time.time() - t1, 1)}  # fmt: skip
-            summary[task_name][method], rows = {}, []
-            for regime, data in tests.items():
-                err = one_step_prediction_error(loss.forward_model, data, loss.context_encoder)
-                summary[task_name][method][regime] = err.mean().item()
-                rows += [dict(r, regime=regime) for r in per_episode(err, data, task_name)]
-            episodes_all[task_name][method] = rows
-            print(task_name, method, {k: f"{v:.4g}" for k, v in summary[task_name][method].items()},
-                  f"fit {fits[task_name][method]['fit_s']} s", flush=True)  # fmt: skip
-        masses = [v for corner in task.regime_corners("train") for v in corner["mass"]]
-        if not args.quick:
-            plot(task_name, episodes_all[task_name], (min(masses), max(masses)),
-                 os.path.join(os.path.dirname(args.out), f"prediction_error_{task_name}.png"))  # fmt: skip
-    result = {
-        "metric": "one-step MSE of the mean prediction, raw observation units, mean over state dims and held-out "
-        "transitions; 'train' = new episodes with training-set physics",
-        "mean_error": summary,
-        "config": config,
-        "fit": fits,
-        "per_episode": episodes_all,
-        "meta": run_metadata(sys.argv if argv is None else ["benchmarks/prediction_error.py", *argv], start),
-    }
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
-    print("wrote", args.out)
-    return result
+        entry = run_task(task_name, args)
+        entry["meta"] = run_metadata(command, start)
+        write_entry(args.out, task_name, entry)
+        print("wrote", task_name, "to", args.out, flush=True)
 
+
+METRIC = ("one-step MSE of the mean prediction, raw observation units, mean over state dims and held-out "
+          "transitions; 'train' = new episodes with training-set physics")  # fmt: skip
+
+
+def write_entry(path: str, task_name: str, entry: dict) -> None:
+    """Merge one task's results into the JSON file (other tasks' entries, e.g. from a parallel run, are kept)."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    result = {"metric": METRIC, "tasks": {}}
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        result["tasks"] = old.get("tasks", {})
+    result["tasks"][task_name] = entry
+    result["mean_error"] = {name: t["mean_error"] for name, t in result["tasks"].items()}
+    with open(path, "w") as f:
+        json.dump(result, f, indent=1)
+
+
+def run_task(task_name: str, args) -> dict:
+    """Collect, fit both methods and evaluate them on one task; returns its JSON entry (and writes its plot)."""
+    task = get_task(task_name)
+    epochs, waves = DEFAULTS.get(task_name, (5, 1))
+    epochs = args.epochs if args.epochs is not None else epochs
+    waves = args.train_waves if args.train_waves is not None else waves
+    train_steps, test_steps, hidden = task.episode_length, args.test_steps, tuple(args.hidden)
+    if args.quick:
+        epochs, waves, train_steps, test_steps, hidden = 1, 1, min(100, train_steps), 50, (32, 32)
+    t0 = time.time()
+    train = collect(task_name, "train", args.train_envs, waves, train_steps, args.seed, args.history)
+    tests = {
+        regime: collect(task_name, regime, args.test_envs, 1, test_steps, args.seed + 1000 + i, args.history,
+                        first_id=10**6)  # fmt: skip
+        for i, regime in enumerate(REGIMES)
+    }
+    config = {"epochs": epochs, "train_transitions": len(train), "train_episodes": args.train_envs * waves,
+              "test_transitions_per_regime": len(tests["train"]), "hidden": list(hidden),
+              "history_length": args.history, "segment_length": args.history, "batch_size": args.batch_size,
+              "threads": args.threads, "collect_s": round(time.time() - t0, 1)}  # fmt: skip
+    summary, episodes, fits = {}, {}, {}
+    for method in METHODS:
+        torch.manual_seed(args.seed)
+        loss = build(method, task_name, args.history, hidden)
+        t1 = time.time()
+        fit = fit_model(loss, train, epochs=epochs, batch_size=args.batch_size, segment_length=args.history,
+                        seed=args.seed)  # fmt: skip
+        fits[method] = {"train_loss": fit.train_loss, "valid_loss": fit.valid_loss, "fit_s": round(time.time() - t1, 1)}
+        summary[method], rows = {}, []
+        for regime, data in tests.items():
+            err = one_step_prediction_error(loss.forward_model, data, loss.context_encoder)
+            summary[method][regime] = err.mean().item()
+            rows += [dict(r, regime=regime) for r in per_episode(err, data, task_name)]
+        episodes[method] = rows
+        print(task_name, method, {k: f"{v:.4g}" for k, v in summary[method].items()}, f"fit {fits[method]['fit_s']} s",
+              flush=True)  # fmt: skip
+    masses = [v for corner in task.regime_corners("train") for v in corner["mass"]]
+    if not args.quick:
+        plot(task_name, episodes, (min(masses), max(masses)),
+             os.path.join(os.path.dirname(args.out), f"prediction_error_{task_name}.png"))  # fmt: skip
+    return {"mean_error": summary, "config": config, "fit": fits, "per_episode": episodes}
 
 if __name__ == "__main__":
     main()

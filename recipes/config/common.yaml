@@ -10,7 +10,7 @@ resume: null            # a run directory: continue it from its last checkpoint
 run_dir: null           # default runs/<method>-<task>-<preset>-s<seed>-<time>
 logger: csv             # csv | tensorboard | wandb | none
 progress: true          # tqdm progress bar
-threads: null           # torch.set_num_threads (null: torch's default)
+threads: 1              # torch.set_num_threads (null: torch default); 1 is fastest for small models on a busy CPU
 
 protocol:
   iterations: null              # including iteration 0 (random actions); paper 20

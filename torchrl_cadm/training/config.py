@@ -45,7 +45,7 @@ DEFAULTS: dict[str, Any] = {
     "run_dir": None,
     "logger": "csv",
     "progress": True,
-    "threads": None,  # torch.set_num_threads (None: torch's default)
+    "threads": 1,  # torch.set_num_threads (None: torch's default); 1 is fastest for these sizes on a busy CPU
     "protocol": {
         "iterations": None,  # including iteration 0 (random actions)
         "episodes_per_iteration": None,
@@ -120,8 +120,8 @@ _SCALED = {
             "batch_size": 64,
             "eval_episodes_per_corner": 2,
         },
-        "model": {"hidden": [128, 128, 128], "encoder_hidden": [64, 32]},
-        "planner": {"candidates": 200, "horizon": 15, "elites": 20, "cem_iterations": 3, "particles_per_member": 1},
+        "model": {"hidden": [64, 64, 64], "encoder_hidden": [64, 32]},
+        "planner": {"candidates": 100, "horizon": 15, "elites": 20, "cem_iterations": 3, "particles_per_member": 1},
     },
     "tiny": {
         "protocol": {

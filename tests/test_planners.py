@@ -382,3 +382,30 @@ def test_done_tracking_skipped_only_for_never_done_tasks():
 
     assert not may_terminate(get_task("halfcheetah")) and may_terminate(get_task("cartpole"))
     assert may_terminate(PointMass(1, done_radius=1.0))
+
+
+def test_context_encoder_then_planner_in_a_sequential():
+    """The encoder writes one context per member ([B, E, ctx]); the planner reads it and plans with it."""
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.modules import CaDMWorldModel, ContextEncoder
+
+    torch.manual_seed(0)
+    task = get_task("pendulum")
+    model = CaDMWorldModel(task, context_dim=3, ensemble_size=2, probabilistic=True, hidden=(16, 16))
+    encoder = ContextEncoder(task.obs_dim, task.action_dim, history_length=4, context_dim=3, hidden=(8,),
+                             ensemble_size=2)
+    env = DynamicsModelEnv(model, task, per_member_context=True)
+    planner = CEMPlanner(env, planning_horizon=4, num_candidates=16, top_k=4, num_particles=4, seed=0)
+    policy = TensorDictSequential(encoder, planner)
+    td = TensorDict({"observation": torch.randn(3, task.obs_dim),
+                     "history": {"observation_delta": torch.randn(3, 4, task.obs_dim),
+                                 "action": torch.rand(3, 4, task.action_dim),
+                                 "mask": torch.ones(3, 4, dtype=torch.bool)}}, batch_size=[3])
+    torch.manual_seed(5)  # probabilistic members sample with torch's global RNG
+    out = policy(td.clone())
+    assert out["context"].shape == (3, 2, 3) and out["action"].shape == (3, task.action_dim)
+    again = CEMPlanner(env, planning_horizon=4, num_candidates=16, top_k=4, num_particles=4, seed=0)
+    torch.manual_seed(5)
+    torch.testing.assert_close(TensorDictSequential(encoder, again)(td.clone())["action"], out["action"])

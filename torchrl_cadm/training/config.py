@@ -341,7 +341,7 @@ def paper_departures(cfg: Mapping) -> list[str]:
             if group == "planner" and key in ("elites", "cem_iterations", "alpha") and cfg["planner"]["type"] == "rs":
                 continue  # unused by random shooting
             if _norm(value) != _norm(ref):
-                out.append(f"{group}.{key}={value} (paper: {ref})")
+                out.append(f"{group}.{key}={value} (paper: {'the task default' if ref is None else ref})")
     return out
 
 

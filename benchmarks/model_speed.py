@@ -17,7 +17,7 @@ the machine is shared. One JSON line per case on stdout; everything also goes to
 ``benchmarks/results/model_speed.json`` with the run metadata.
 
 Example:
-    python benchmarks/model_speed.py --device cpu --threads 2
+    python benchmarks/model_speed.py --device cpu --threads 2 1
 """
 
 from __future__ import annotations
@@ -149,13 +149,15 @@ def run_case(case: str, impls: dict[str, Impl], args, device: torch.device) -> d
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, nargs="+", default=[2],
+                        help="torch CPU thread counts; every case is run for each (e.g. --threads 2 1)")
     parser.add_argument("--ensemble", type=int, default=5)
     parser.add_argument("--train-rows", type=int, default=256, help="rows per member per training step")
     parser.add_argument("--infer-rows", type=int, default=1000, help="rows per member per inference call")
     parser.add_argument("--envs", type=int, default=10, help="envs sharing a context in infer_split_context")
-    parser.add_argument("--iters", type=int, default=20, help="calls per timed block")
-    parser.add_argument("--repeats", type=int, default=9, help="interleaved timed blocks per implementation")
+    parser.add_argument("--iters", type=int, default=3, help="calls per timed block (short blocks, many repeats:"
+                        " robust medians under a fluctuating load)")
+    parser.add_argument("--repeats", type=int, default=21, help="interleaved timed blocks per implementation")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                                       "model_speed.json"))  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
@@ -163,17 +165,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.infer_rows % args.envs:
         raise ValueError(f"--infer-rows ({args.infer_rows}) must be a multiple of --envs ({args.envs})")
     start = time.time()
-    torch.set_num_threads(args.threads)
+    load_start = os.getloadavg()
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
     impls = {name: Impl(name, args.ensemble, device) for name in ("ours", "loop", "vmap")}
     results = []
-    for case in ("train", "infer", "infer_split_context"):
-        res = run_case(case, impls, args, device)
-        print(json.dumps(res), flush=True)
-        results.append(res)
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for case in ("train", "infer", "infer_split_context"):
+            res = {**run_case(case, impls, args, device), "threads": threads}
+            print(json.dumps(res), flush=True)
+            results.append(res)
     meta = run_metadata([sys.argv[0], *(sys.argv[1:] if argv is None else argv)], start)
-    meta.update(device=str(device), threads=args.threads)
+    # other jobs share this machine: the 1-minute load averages at start and end say how much
+    meta.update(device=str(device), threads=args.threads, load_average_start=load_start[0],
+                load_average_end=os.getloadavg()[0])
     if device.type == "cuda":
         meta["gpu"] = torch.cuda.get_device_name(device)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)

@@ -11,7 +11,14 @@ from torchrl_cadm.envs.base import Task
 from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker, reconstruct_transitions
 from torchrl_cadm.objectives.grbal_loss import GrBALLoss
 
-torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread in every test: closing a TorchRL batched env raises torch's thread count
+    (``BatchedEnvBase.close``), and two threads on this shared 2-core box are many times slower."""
+    torch.set_num_threads(1)
+    yield
 
 _A = torch.tensor([[0.95, 0.10], [-0.10, 0.95]])
 _B = torch.tensor([0.5, 1.0])
@@ -107,7 +114,7 @@ def meta_train(model, steps, first_order=False, seed=1, lr=3e-3):
         start = int(torch.randint(M, 2 * M + 1, (1,), generator=g))
         out = loss_fn(segments(obs[idx], act[idx], start, M, M))
         opt.zero_grad()
-        out["loss_grbal"].backward()
+        out["loss_forward"].backward()
         opt.step()
         history.append(out.detach())
     return history
@@ -195,15 +202,15 @@ def test_second_and_first_order_gradients_differ_and_both_train():
         model = make_model(seed=5)
         obs, act, _ = simulate(16, 2 * M, seed=9)
         out = GrBALLoss(model, first_order=first_order)(segments(obs, act, M, M, M))
-        out["loss_grbal"].backward()
+        out["loss_forward"].backward()
         grads[first_order] = torch.cat([p.grad.flatten() for p in model.parameters()])
     diff = (grads[False] - grads[True]).norm() / grads[False].norm()
     assert diff > 1e-3, diff.item()
     for first_order in (False, True):
         model = make_model(seed=6)
         hist = meta_train(model, 120, first_order=first_order, seed=2)
-        early = torch.stack([h["loss_grbal"] for h in hist[:10]]).mean()
-        late = torch.stack([h["loss_grbal"] for h in hist[-10:]]).mean()
+        early = torch.stack([h["loss_forward"] for h in hist[:10]]).mean()
+        late = torch.stack([h["loss_forward"] for h in hist[-10:]]).mean()
         assert late < 0.75 * early, (first_order, early.item(), late.item())
 
 
@@ -294,3 +301,39 @@ def test_loss_in_task_chunks_equals_one_pass():
     one, chunked = GrBALLoss(model)(seg), GrBALLoss(model, task_chunk=6)(seg)
     for key in one.keys():
         torch.testing.assert_close(one[key], chunked[key])
+
+
+def pendulum_buffer(history_length, segment_length):
+    """Random-action Pendulum data (4 envs x 30 steps) in the package's replay buffer."""
+    from torchrl_cadm.data import make_replay_buffer
+    from torchrl_cadm.envs import make_env
+
+    env = make_env("pendulum", num_envs=4, seed=0, history_length=history_length)
+    torch.manual_seed(0)
+    td = env.rollout(30, break_when_any_done=False)
+    td["collector", "traj_ids"] = torch.arange(4)[:, None].expand(4, 30)
+    threads = torch.get_num_threads()
+    env.close()  # now, not at garbage collection: closing raises torch's thread count, restored here
+    torch.set_num_threads(threads)
+    rb = make_replay_buffer(1000, segment_length=segment_length, batch_size=8)
+    rb.extend(td.reshape(-1))
+    return rb
+
+
+def test_fits_through_fit_model_and_evaluates_under_no_grad():
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.training import fit_model
+
+    rb = pendulum_buffer(history_length=4, segment_length=4)
+    torch.manual_seed(0)
+    model = GrBALDynamics(get_task("pendulum"), hidden=(16, 16), adapt_batch=4, inner_lr=0.1)
+    loss = GrBALLoss(model)
+    result = fit_model(loss, rb, epochs=2, batch_size=8, valid_fraction=0.25, seed=0)
+    assert len(result.valid_loss) == 2 and all(v > 0 for v in result.valid_loss)
+    assert model.target_normalizer.std.ne(1).all()  # refitted on the buffer
+    seg = rb.sample()
+    with torch.no_grad():
+        quiet = loss(seg)
+    loud = loss(seg)
+    torch.testing.assert_close(quiet["loss_forward"], loud["loss_forward"].detach())
+    assert quiet["post_adaptation_mse"] != quiet["pre_adaptation_mse"]

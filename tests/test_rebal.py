@@ -11,7 +11,14 @@ from test_grbal import GainTask, segments, simulate
 from torchrl_cadm.modules.rebal import ReBALDynamics, ReBALStateTracker
 from torchrl_cadm.objectives.rebal_loss import ReBALLoss
 
-torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread in every test: closing a TorchRL batched env raises torch's thread count
+    (``BatchedEnvBase.close``), and two threads on this shared 2-core box are many times slower."""
+    torch.set_num_threads(1)
+    yield
 
 T = 24
 HIDDEN = 32
@@ -46,7 +53,7 @@ def trained():
         idx = torch.randint(0, 512, (32,), generator=g)
         out = loss_fn(episodes(obs[idx], act[idx]))
         opt.zero_grad()
-        out["loss_rebal"].backward()
+        out["loss_forward"].backward()
         opt.step()
     return model
 
@@ -129,8 +136,8 @@ def test_truncated_bptt_same_loss_different_gradients():
     for bptt in (T, 4):
         model = make_model(seed=2)
         out = ReBALLoss(model, bptt_length=bptt)(data)
-        out["loss_rebal"].backward()
-        losses.append(out["loss_rebal"].detach())
+        out["loss_forward"].backward()
+        losses.append(out["loss_forward"].detach())
         grads.append(model.lstm.weight_hh_l0.grad.clone())
     torch.testing.assert_close(losses[0], losses[1])
     assert (grads[0] - grads[1]).norm() > 1e-3 * grads[0].norm()
@@ -208,3 +215,17 @@ def test_state_survives_a_torchrl_collector_across_batches():
     with torch.no_grad():
         _, (h, _) = model.sequence_output(traj["observation"][:, :6], traj["action"][:, :6])
     torch.testing.assert_close(traj["rebal", "h"][:, 6], h, rtol=1e-5, atol=1e-6)
+
+
+def test_fits_through_fit_model_with_burn_in():
+    from test_grbal import pendulum_buffer
+
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.training import fit_model
+
+    rb = pendulum_buffer(history_length=1, segment_length=10)
+    torch.manual_seed(0)
+    model = ReBALDynamics(get_task("pendulum"), hidden_size=8)
+    result = fit_model(ReBALLoss(model, burn_in=2), rb, epochs=2, batch_size=8, valid_fraction=0.25, seed=0)
+    assert len(result.train_loss) == 2 and result.train_loss[1] < result.train_loss[0]
+    assert model.target_normalizer.std.ne(1).all()

@@ -259,8 +259,10 @@ class GrBALDynamics(KeyedModule):
         steps = self.inner_steps if steps is None else int(steps)
         lr = self.inner_lr if lr is None else float(lr)
         step = lr * (mask.sum(-1) >= self.min_history).to(obs.dtype)
-        params = list(params)
+        outside_graph = not torch.is_grad_enabled()
         with torch.enable_grad():
+            if outside_graph:  # called under no_grad (evaluation): the copies are in no graph; use fresh leaves
+                params = [p.detach().requires_grad_() for p in params]
             for _ in range(steps):
                 loss = self.task_losses(params, obs, action, next_obs, mask).sum()
                 grads = torch.autograd.grad(loss, params, create_graph=create_graph)

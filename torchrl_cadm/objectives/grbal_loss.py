@@ -37,14 +37,15 @@ class GrBALLoss(LossModule):
     ``("history", "observation_delta" | "action" | "mask")`` (``K >= min_history`` slots).
 
     Returns:
-        a TensorDict with ``loss_grbal`` (the post-adaptation MSE, the training objective) and the
+        a TensorDict with ``loss_forward`` (the post-adaptation MSE, the training objective; named like
+        CaDMLoss's forward term so that ``fit_model`` reports it as the prediction loss) and the
         detached metrics ``pre_adaptation_mse`` (``theta*`` on the same steps), ``post_adaptation_mse``
         and ``adapted_fraction`` (tasks with enough history to adapt).
 
     Example:
         >>> loss = GrBALLoss(model)  # doctest: +SKIP
         >>> out = loss(segments)     # segments: [10, 16] steps with a history of 16  # doctest: +SKIP
-        >>> out["loss_grbal"].backward()  # doctest: +SKIP
+        >>> out["loss_forward"].backward()  # doctest: +SKIP
     """
 
     @dataclass
@@ -90,7 +91,13 @@ class GrBALLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_grbal", "pre_adaptation_mse", "post_adaptation_mse", "adapted_fraction"]
+        return ["loss_forward", "pre_adaptation_mse", "post_adaptation_mse", "adapted_fraction"]
+
+    def fit_normalizers(self, data: TensorDictBase) -> None:
+        """Refit the model's normalizers on a flat ``[N]`` tensordict of transitions (all stored data)."""
+        k = self.tensor_keys
+        obs = data.get(k.observation)
+        self.model.fit_normalizers(obs, data.get(k.action).to(obs.dtype), data.get(k.next_observation))
 
     def adaptation_data(self, tensordict: TensorDictBase):
         """The inner-step transitions ``[B, M, *]`` and their mask, rebuilt from the history at step 0."""
@@ -136,7 +143,7 @@ class GrBALLoss(LossModule):
         loss = (post * valid).sum() / count
         return TensorDict(
             {
-                "loss_grbal": loss,
+                "loss_forward": loss,
                 "pre_adaptation_mse": ((pre * valid).sum() / count).detach(),
                 "post_adaptation_mse": loss.detach(),
                 "adapted_fraction": adapted.mean(),

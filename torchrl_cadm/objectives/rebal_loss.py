@@ -40,12 +40,13 @@ class ReBALLoss(LossModule):
     ``("rebal", "h")`` / ``("rebal", "c")`` at step 0.
 
     Returns:
-        a TensorDict with ``loss_rebal`` and the detached metric ``first_step_mse`` / ``last_step_mse``
+        a TensorDict with ``loss_forward`` (named like CaDMLoss's forward term, so that ``fit_model``
+        reports it as the prediction loss) and the detached metrics ``first_step_mse`` / ``last_step_mse``
         (the error at the first / last valid step counted, a quick view of in-context adaptation).
 
     Example:
         >>> loss = ReBALLoss(model, bptt_length=100)  # doctest: +SKIP
-        >>> loss(episodes)["loss_rebal"].backward()   # episodes: [10, 200] steps  # doctest: +SKIP
+        >>> loss(episodes)["loss_forward"].backward()   # episodes: [10, 200] steps  # doctest: +SKIP
     """
 
     INITIAL_STATES = ("zeros", "recorded")
@@ -85,7 +86,13 @@ class ReBALLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_rebal", "first_step_mse", "last_step_mse"]
+        return ["loss_forward", "first_step_mse", "last_step_mse"]
+
+    def fit_normalizers(self, data: TensorDictBase) -> None:
+        """Refit the model's normalizers on a flat ``[N]`` tensordict of transitions (all stored data)."""
+        k = self.tensor_keys
+        obs = data.get(k.observation)
+        self.model.fit_normalizers(obs, data.get(k.action).to(obs.dtype), data.get(k.next_observation))
 
     def step_errors(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-step squared errors ``[B, T]`` (mean over target dims) and the mask of the steps counted."""
@@ -121,5 +128,5 @@ class ReBALLoss(LossModule):
             first = per_step[counted[0]] if counted.numel() else per_step.new_zeros(())
             last = per_step[counted[-1]] if counted.numel() else per_step.new_zeros(())
         return TensorDict(
-            {"loss_rebal": loss, "first_step_mse": first.detach(), "last_step_mse": last.detach()}, batch_size=[]
+            {"loss_forward": loss, "first_step_mse": first.detach(), "last_step_mse": last.detach()}, batch_size=[]
         )

@@ -239,3 +239,23 @@ def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
     md = (tmp_path / "t1.md").read_text()
     assert "-600.0 +- 100.0 (n=2) [-593.7 +- 48.6]" in md and "not the paper's" in md
     assert json.loads((tmp_path / "t1.json").read_text())["metadata"]["command"].startswith("python ")
+
+
+def test_registered_method_plugs_into_the_loop_with_its_options(tmp_path):
+    from torchrl_cadm.training import methods
+
+    seen = {}
+
+    def build(spec, task, cfg):
+        seen["options"] = dict(cfg["options"])
+        return methods.build_context_model(spec, task, cfg)
+
+    spec = methods.register_method(methods.MethodSpec(
+        "toy_method", "Toy", build, config_defaults={"tiny": {"options": {"inner_steps": 2, "inner_lr": 0.1}}}))
+    try:
+        out = train(tiny(tmp_path, method="toy_method", options={"inner_lr": 0.5}, protocol={"iterations": 1}),
+                    verbose=False)
+    finally:
+        methods._METHODS.pop(spec.name)
+    assert seen["options"] == {"inner_steps": 2, "inner_lr": 0.5}  # preset default, then the user's value
+    assert out["method_label"] == "Toy" and out["status"] == "complete"

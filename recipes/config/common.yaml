@@ -46,6 +46,8 @@ planner:
   cem_iterations: null    # cem; paper 5
   alpha: null             # cem smoothing; paper 0.1
 
+options: {}               # method-specific settings (a method's own config may fill this group)
+
 hydra:
   run:
     dir: .

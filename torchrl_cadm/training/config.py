@@ -80,6 +80,8 @@ DEFAULTS: dict[str, Any] = {
         "cem_iterations": None,
         "alpha": None,
     },
+    # free-form, method-specific settings (e.g. GrBAL's inner learning rate); each method checks its own
+    "options": {},
 }
 
 _PAPER = {
@@ -160,6 +162,10 @@ def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
             raise ValueError(f"unknown config key {where + str(key)!r}; valid keys{' in ' + where[:-1] if where else ''}: "
                              f"{valid}")
         if isinstance(schema[key], dict):
+            if not schema[key]:  # free-form group
+                if value is not None and not isinstance(value, Mapping):
+                    raise ValueError(f"config key {where + key!r} must be a group (a mapping), got {value!r}")
+                continue
             if not isinstance(value, Mapping):
                 raise ValueError(f"config key {where + key!r} must be a group with keys {', '.join(schema[key])}")
             _check_keys(value, schema[key], where + key + ".")
@@ -217,7 +223,7 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
             raise ValueError(f"unknown {key} {user[key]!r}; valid {key}s: {', '.join(choices)}")
     _check_task_and_method(user["task"], user["method"])
     resolved = _merge(user, preset_values(user["preset"], user["task"], user["method"]), skip_none=False)
-    resolved = _merge(resolved, {g: user[g] for g in ("protocol", "model", "planner")}, skip_none=True)
+    resolved = _merge(resolved, {g: user[g] for g in ("protocol", "model", "planner", "options")}, skip_none=True)
     if resolved["planner"]["type"] == "auto":
         resolved["planner"]["type"] = "rs" if user["task"] in CLASSIC_TASKS else "cem"
     validate_config(resolved)

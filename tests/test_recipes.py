@@ -47,8 +47,9 @@ def test_every_recipe_runs_end_to_end(tmp_path, method):
     assert all(len(c["returns"]) == 1 for c in ev["moderate"]["corners"])
     assert (run / "learning_curve.png").stat().st_size > 0
     assert (run / "config.yaml").exists()
-    scalars = run / "logs" / "scalars"
-    assert (scalars / "eval" / "moderate" / "return.csv").exists() or any(scalars.rglob("*return*.csv"))
+    rows = (run / "logs" / "scalars" / "eval" / "moderate" / "return.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["0", "1"]
+    assert (run / "logs" / "scalars" / "eval" / "moderate" / "corner1.csv").exists()
     fit = out["iterations"][-1]["fit"]
     assert len(fit["train_loss"]) == 1 and all(map(torch.isfinite, torch.tensor(fit["train_loss"])))
 
@@ -83,6 +84,8 @@ def test_ctrl_c_saves_and_resume_continues_exactly(tmp_path):
     resumed = train({"resume": str(tmp_path / "cut"), "progress": False}, verbose=False)
     assert resumed["status"] == "complete" and load_checkpoint(tmp_path / "cut" / CHECKPOINT_NAME)["iteration"] == 2
     assert sorted(os.listdir(tmp_path)) == ["cut", "full"]  # resumed in place
+    rows = (tmp_path / "cut" / "logs" / "scalars" / "eval" / "train" / "return.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["0", "1", "2"]  # the CSV log continues
     assert resumed["config"] == {**full["config"], "run_dir": resumed["config"]["run_dir"]}
     assert eval_means(resumed) == eval_means(full)
     assert [h["fit"]["train_loss"] for h in resumed["iterations"]] == [h["fit"]["train_loss"] for h in

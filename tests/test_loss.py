@@ -22,6 +22,15 @@ def _models(ensemble_size=1, probabilistic=False, seed=0):
     return enc, fwd, BackwardModel.from_forward(fwd)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models: one thread is much faster than two on a shared, loaded CPU."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def data():
     return damped_gain_data([0.5, 1.0, 2.0], episodes_per_gain=2, episode_length=12, history_length=K, seed=3)

@@ -216,13 +216,17 @@ def _load_table1():
     return module
 
 
-def _fake_run(path, method, label, seed, train_returns, moderate):
+def _fake_run(path, method, label, seed, train_returns, moderate, extra=()):
+    extra = list(extra)
     iterations = [{"iteration": i, "eval": {"train": {"mean": t, "std": 0.0}, "moderate": {"mean": m, "std": 0.0}}}
                   for i, (t, m) in enumerate(zip(train_returns, moderate))]
     from torchrl_cadm.training.report import summarize_run
 
+    from torchrl_cadm.training.config import paper_departures
+
+    departures = paper_departures(resolve_config({"task": "pendulum", "method": method, "preset": "cpu"}))
     run = {"method": method, "method_label": label, "task": "pendulum", "seed": seed, "preset": "cpu",
-           "status": "complete", "metadata": {"wall_time_s": 1.0}, "protocol_departures": ["protocol.iterations=2"],
+           "status": "complete", "metadata": {"wall_time_s": 1.0}, "protocol_departures": departures + extra,
            "iterations": iterations, "summary": summarize_run(iterations)}
     path.write_text(json.dumps(run))
 
@@ -233,12 +237,14 @@ def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
     _fake_run(tmp_path / "a.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-900, -300], [-800, -500])
     _fake_run(tmp_path / "b.json", "cadm_vanilla", "Vanilla + CaDM", 1, [-200, -400], [-700, -100])
     (tmp_path / "unrelated.json").write_text("{\"x\": 1}")
+    _fake_run(tmp_path / "c.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-1], [-1], extra=["protocol.num_envs=4"])
     out = table1.main([str(tmp_path), "--out", str(tmp_path / "t1")])
     cell = out["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]
     assert (cell["mean"], cell["std"], cell["n"]) == (-600.0, 100.0, 2)
     assert cell["paper"] == [-593.7, 48.6]
     final = table1.main([str(tmp_path), "--select", "final", "--out", str(tmp_path / "t2")])
     assert final["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["mean"] == -300.0
+    assert out["tables"]["cpu + protocol.num_envs=4"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["n"] == 1
     md = (tmp_path / "t1.md").read_text()
     assert "-600.0 +- 100.0 (n=2) [-593.7 +- 48.6]" in md and "not the paper's" in md
     assert json.loads((tmp_path / "t1.json").read_text())["metadata"]["command"].startswith("python ")

@@ -10,7 +10,7 @@ Writes ``benchmarks/results/prediction_error.json`` (per task, method and regime
 error, plus per-episode errors with their physics, the fit curves and the run metadata) and
 ``benchmarks/results/prediction_error_<task>.png`` (error against mass, the paper's Figure 4b).
 
-Run: ``python benchmarks/prediction_error.py`` (defaults sized for ~15 min on 2 loaded cores), or one
+Run: ``python benchmarks/prediction_error.py`` (defaults: ~10 min per task on 2 shared cores), or one
 process per task (``--tasks pendulum`` / ``--tasks halfcheetah``: each merges its entry into the same file);
 ``--quick --out /tmp/x.json`` for a smoke run.
 """
@@ -39,7 +39,7 @@ RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 REGIMES = ("train", "moderate", "extreme")
 METHODS = ("vanilla_dm", "vanilla_cadm")
 #: (epochs, waves of train episodes) per task, sized for ~15 min on a shared 2-core CPU
-DEFAULTS = {"pendulum": (10, 3), "halfcheetah": (4, 1)}
+DEFAULTS = {"pendulum": (30, 3), "halfcheetah": (8, 1)}
 KEEP = ("observation", "action", ("next", "observation"), ("history", "observation_delta"), ("history", "action"),
         ("history", "mask"))  # fmt: skip
 
@@ -111,7 +111,7 @@ def plot(task_name: str, episodes: dict, train_range: tuple[float, float], path:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="+", default=["pendulum", "halfcheetah"])
-    parser.add_argument("--epochs", type=int, default=None, help="default: 10 pendulum, 4 halfcheetah")
+    parser.add_argument("--epochs", type=int, default=None, help="default: 30 pendulum, 8 halfcheetah")
     parser.add_argument("--train-envs", type=int, default=10)
     parser.add_argument("--train-waves", type=int, default=None, help="default: 3 pendulum, 1 halfcheetah")
     parser.add_argument("--test-envs", type=int, default=10)
@@ -127,6 +127,7 @@ def main(argv=None):
     start = time.time()
     torch.set_num_threads(args.threads)
     command = sys.argv if argv is None else ["benchmarks/prediction_error.py", *argv]
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     for task_name in args.tasks:
         entry = run_task(task_name, args)
         entry["meta"] = run_metadata(command, start)

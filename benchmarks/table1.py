@@ -84,8 +84,8 @@ def aggregate(files: list[str], select: str = "best") -> dict:
     for path in files:
         with open(path) as f:
             run = json.load(f)
-        if not run.get("summary"):
-            continue
+        if not run.get("summary") or run.get("status") != "complete":
+            continue  # a run still going, interrupted, or never evaluated
         group = groups[protocol_name(run)]
         group["runs"].append({"file": os.path.relpath(path, ROOT), "method": run["method"], "task": run["task"],
                               "seed": run["seed"], "status": run["status"],

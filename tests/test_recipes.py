@@ -80,6 +80,7 @@ def test_ctrl_c_saves_and_resume_continues_exactly(tmp_path):
 
     cut = train(tiny(tmp_path, "cut", protocol={"iterations": 3}), hooks=[interrupt], verbose=False)
     assert cut["status"] == "interrupted" and len(cut["iterations"]) == 1
+    assert json.loads((tmp_path / "cut" / "results.json").read_text())["status"] == "interrupted"
     assert load_checkpoint(tmp_path / "cut" / CHECKPOINT_NAME)["iteration"] == 0
     resumed = train({"resume": str(tmp_path / "cut"), "progress": False}, verbose=False)
     assert resumed["status"] == "complete" and load_checkpoint(tmp_path / "cut" / CHECKPOINT_NAME)["iteration"] == 2
@@ -101,6 +102,7 @@ def test_killed_process_resumes_from_last_checkpoint(tmp_path):
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 9, proc.stderr[-2000:]
     assert load_checkpoint(run / CHECKPOINT_NAME)["iteration"] == 0
+    assert json.loads((run / "results.json").read_text())["status"] == "running"  # it never finished
     assert not list(run.glob(".tmp-*"))  # no half-written files left behind
     resumed = train({"resume": str(run), "progress": False}, verbose=False)
     assert [h["iteration"] for h in resumed["iterations"]] == [0, 1]
@@ -237,6 +239,9 @@ def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
     _fake_run(tmp_path / "a.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-900, -300], [-800, -500])
     _fake_run(tmp_path / "b.json", "cadm_vanilla", "Vanilla + CaDM", 1, [-200, -400], [-700, -100])
     (tmp_path / "unrelated.json").write_text("{\"x\": 1}")
+    _fake_run(tmp_path / "running.json", "cadm_vanilla", "Vanilla + CaDM", 2, [0], [0])
+    running = json.loads((tmp_path / "running.json").read_text())
+    (tmp_path / "running.json").write_text(json.dumps({**running, "status": "running"}))  # left out
     _fake_run(tmp_path / "c.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-1], [-1], extra=["protocol.num_envs=4"])
     out = table1.main([str(tmp_path), "--out", str(tmp_path / "t1")])
     cell = out["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]

@@ -192,7 +192,8 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         verbose: print the protocol note and the final table.
 
     Returns:
-        the content of ``results.json`` (``status`` is ``"complete"`` or ``"interrupted"``).
+        the content of ``results.json`` (``status`` is ``"complete"`` or ``"interrupted"``; ``"running"`` in the
+        file while the run goes on).
     """
     from torchrl_cadm.data import make_replay_buffer
     from torchrl_cadm.envs import get_task, make_env
@@ -247,7 +248,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         eval_env, layout = make_eval_env(task, p["eval_regimes"], p["eval_episodes_per_corner"],
                                          history_length=m["history_length"], device=device)
         set_episode_length(eval_env, steps)
-    status = "complete"
+    status = "running"  # what results.json says while the run goes on
     bar = _Progress(bool(cfg["progress"]), p["iterations"], first, f"{cfg['method']}/{cfg['task']}")
 
     def results() -> dict:
@@ -301,6 +302,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             bar.advance(f"it {it}: collect={record['collect_return']['mean']:.1f} {ev_text}")
             for hook in hooks:
                 hook(record)
+        status = "complete"
     except KeyboardInterrupt:
         status = "interrupted"
     finally:

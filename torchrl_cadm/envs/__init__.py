@@ -18,7 +18,8 @@ for _module in ("mujoco_tasks", "dmc"):
         if _err.name != f"torchrl_cadm.envs.{_module}":
             raise
 
-from torchrl_cadm.envs.factory import make_env, make_single_env
+from torchrl_cadm.envs.factory import BACKENDS, make_env, make_single_env
+from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.guard import InstabilityGuard
 from torchrl_cadm.envs.history import TransitionHistory
 from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners, sample_parameters
@@ -27,6 +28,8 @@ from torchrl_cadm.envs.registration import register_gymnasium_envs
 register_gymnasium_envs()
 
 __all__ = [
+    "BACKENDS",
+    "FusedTaskEnv",
     "REGIMES",
     "TASK_PRESETS",
     "InstabilityGuard",

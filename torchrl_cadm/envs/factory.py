@@ -5,9 +5,10 @@ from __future__ import annotations
 import functools
 
 import torch
-from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
 from torchrl_cadm.envs.base import Task, check_regime, get_task
+from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.guard import InstabilityGuard
 from torchrl_cadm.envs.history import TransitionHistory
 from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners
@@ -35,11 +36,14 @@ def make_single_env(task: Task | str, regime="train", device="cpu") -> Transform
 
 def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | None = 0,
              device: str | torch.device = "cpu", history_length: int = 10, parallel: bool = False, *,
-             mp_start_method: str | None = None) -> TransformedEnv:
+             mp_start_method: str | None = None, backend: str | None = None) -> EnvBase:
     """Build the batched env of a task: ``num_envs`` randomized workers, history, step counting.
 
-    Layout: ``TransformedEnv(SerialEnv|ParallelEnv(num_envs, make_single_env), Compose(TransitionHistory,
-    StepCounter(max_steps=task.episode_length), InitTracker()))``. The per-worker part (randomization and
+    Layout (``backend="serial"`` / ``"parallel"``): ``TransformedEnv(SerialEnv|ParallelEnv(num_envs,
+    make_single_env), Compose(TransitionHistory, StepCounter(max_steps=task.episode_length), InitTracker()))``.
+    ``backend="fused"`` gives a :class:`~torchrl_cadm.envs.fused.FusedTaskEnv`: the same keys, specs and, for
+    the same seed and actions, the same values, with the whole stack in one hand-written batched step
+    (gymnasium-based tasks only, not dm_control). The per-worker part (randomization and
     the instability guard) must sit next to each simulator; the history and step counting act on the
     whole batch at once. Batch size is ``[num_envs]`` (also for one env).
 
@@ -51,12 +55,15 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
         device: device of the env and its outputs.
         history_length: K of :class:`TransitionHistory` (0 disables the history).
         parallel: use a :class:`~torchrl.envs.ParallelEnv` (one process per env) instead of a
-            :class:`~torchrl.envs.SerialEnv`.
+            :class:`~torchrl.envs.SerialEnv` (the same as ``backend="parallel"``).
         mp_start_method: multiprocessing start method of the :class:`~torchrl.envs.ParallelEnv` workers
             (``"fork"`` starts much faster than TorchRL's default ``"spawn"``); ignored for serial envs.
+        backend: ``"serial"``, ``"parallel"`` or ``"fused"``. ``None`` (default): ``"parallel"`` if
+            ``parallel`` else ``"serial"``.
 
     Raises:
-        ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``.
+        ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``,
+            unknown ``backend``, ``backend`` contradicting ``parallel=True``, ``"fused"`` for a dm_control task.
 
     Example:
         >>> env = make_env("cartpole", "train", num_envs=2, seed=0, history_length=5)
@@ -73,8 +80,14 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
         raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
     if isinstance(history_length, bool) or not isinstance(history_length, int) or history_length < 0:
         raise ValueError(f"history_length must be an int >= 0, got {history_length!r}")
+    backend = _check_backend(backend, parallel)
+    if backend == "fused":
+        env = FusedTaskEnv(task, regime, num_envs, device=device, history_length=history_length)
+        if seed is not None:
+            env.set_seed(seed)
+        return env
     create = functools.partial(make_single_env, task.name if _is_registered(task) else task, regime, device)
-    if parallel:
+    if backend == "parallel":
         extra = {} if mp_start_method is None else {"mp_start_method": mp_start_method}
         batched = ParallelEnv(num_envs, create, device=device, **extra)
     else:
@@ -87,6 +100,19 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+BACKENDS = ("serial", "parallel", "fused")
+
+
+def _check_backend(backend: str | None, parallel: bool) -> str:
+    if backend is None:
+        return "parallel" if parallel else "serial"
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
+    if parallel and backend != "parallel":
+        raise ValueError(f"parallel=True contradicts backend={backend!r}; pass only backend")
+    return backend
 
 
 def _is_registered(task: Task) -> bool:

@@ -1,0 +1,210 @@
+"""``backend="fused"`` (:class:`FusedTaskEnv`) against ``backend="serial"``: same specs, same data, same seeds."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_cadm.envs import FusedTaskEnv, get_task, make_env, task_names
+from torchrl_cadm.envs.classic import PendulumTask, RandomPendulumEnv
+from torchrl_cadm.envs.mujoco.gym_envs import unwrap_mujoco_env
+
+GYM_TASKS = ["cartpole", "pendulum", "halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def short_task(name: str, episode_length: int):
+    """The task ``name`` with a short episode (an unregistered subclass: make_env passes the object)."""
+    cls = type(get_task(name))
+    return type(f"Short{cls.__name__}", (cls,), {"episode_length": episode_length})()
+
+
+def random_actions(task, steps: int, num_envs: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    if task.discrete:
+        return torch.nn.functional.one_hot(torch.randint(task.action_dim, (steps, num_envs), generator=gen),
+                                           task.action_dim)
+    return torch.rand(steps, num_envs, task.action_dim, generator=gen) * 2 - 1
+
+
+def drive(env, actions, partial_reset_at=None, mask=None):
+    """Step ``actions`` with ``step_and_maybe_reset``; optionally a partial reset; return (data, roots)."""
+    root = env.reset()
+    data, roots = [], []
+    for t, action in enumerate(actions):
+        if t == partial_reset_at:
+            root = env.reset(root.set("_reset", mask.clone()))
+        root.set("action", action)
+        out, root = env.step_and_maybe_reset(root)
+        data.append(out.clone())
+        roots.append(root.clone())
+    return torch.stack(data, 1), torch.stack(roots, 1)
+
+
+def assert_same(a, b):
+    keys_a, keys_b = set(a.keys(True, True)), set(b.keys(True, True))
+    assert keys_a == keys_b, keys_a ^ keys_b
+    for key in keys_a:
+        x, y = a.get(key), b.get(key)
+        assert x.dtype == y.dtype and x.shape == y.shape, key
+        assert torch.equal(x, y), key
+
+
+def both(task, **kwargs):
+    return (make_env(task, backend="serial", **kwargs), make_env(task, backend="fused", **kwargs))
+
+
+@pytest.mark.parametrize("name", GYM_TASKS)
+def test_fused_equals_serial(name):
+    """Several short episodes with truncation, a partial reset and staggered auto-resets: identical data."""
+    task = short_task(name, 6)
+    serial, fused = both(task, regime="train", num_envs=3, seed=5, history_length=4)
+    for key in ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec",
+                "full_state_spec"):
+        assert getattr(serial, key) == getattr(fused, key), key
+    actions = random_actions(task, 22, 3)
+    mask = torch.tensor([[True], [False], [True]])
+    data_s, roots_s = drive(serial, actions, partial_reset_at=3, mask=mask)
+    data_f, roots_f = drive(fused, actions, partial_reset_at=3, mask=mask)
+    assert_same(data_s, data_f)
+    assert_same(roots_s, roots_f)
+    done = data_f["next", "done"].squeeze(-1)
+    assert done.sum() >= 6 and not torch.equal(done[0], done[1])  # several episodes, staggered
+    assert data_f["next", "truncated"].any()
+    assert data_f["is_init"][:, 1:].any()  # auto-resets happened mid-stream
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        check_env_specs(fused)
+
+
+def test_cartpole_terminations_match():
+    task = get_task("cartpole")
+    serial, fused = both(task, regime="extreme", num_envs=4, seed=1, history_length=2)
+    actions = random_actions(task, 60, 4, seed=3)
+    data_s, _ = drive(serial, actions)
+    data_f, _ = drive(fused, actions)
+    assert data_f["next", "terminated"].sum() >= 4
+    assert_same(data_s, data_f)
+
+
+def test_rollout_and_seed_chain_match():
+    serial, fused = both("pendulum", regime="moderate", num_envs=2, seed=None, history_length=0)
+    assert serial.set_seed(11) == fused.set_seed(11)
+    torch.manual_seed(0)
+    a = serial.rollout(12, break_when_any_done=True)
+    torch.manual_seed(0)
+    b = fused.rollout(12, break_when_any_done=True)
+    assert "history" not in b.keys()
+    assert_same(a, b)
+
+
+def test_partial_reset_keeps_the_other_envs():
+    env = make_env("pendulum", "extreme", num_envs=3, seed=0, backend="fused", history_length=3)
+    draws = [[], [], []]
+    td = env.reset()
+    for i in range(3):
+        draws[i].append(float(td["physics", "mass"][i]))
+    for _ in range(4):
+        td = env.rand_step(td)["next"]
+    before = td.clone()
+    td = env.reset(td.set("_reset", torch.tensor([[False], [True], [False]])))
+    keep = torch.tensor([0, 2])
+    assert_same(td[keep].exclude("is_init"), before[keep].exclude("is_init"))
+    assert not td["is_init"][keep].any() and td["is_init"][1].all()
+    assert td["step_count"][1].item() == 0 and not td["history", "mask"][1].any()
+    assert torch.equal(td["history", "observation_delta"][1], torch.zeros(3, 3))
+    # env 1's second draw is the second draw of its own seeded generator
+    ref = make_env("pendulum", "extreme", num_envs=3, seed=0, backend="serial", history_length=3)
+    ref_td = ref.reset()
+    ref_td = ref.reset(ref_td.set("_reset", torch.tensor([[False], [True], [False]])))
+    assert td["physics", "mass"][1] == ref_td["physics", "mass"][1]
+
+
+# ---------------------------------------------------------------------- instability guard
+class _NaNPendulumEnv(RandomPendulumEnv):
+    """NaN state and infinite reward from the third step of an episode when the mass is >= 1e6."""
+
+    def reset(self, **kwargs):
+        self.steps = 0
+        return super().reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self.steps += 1
+        if self.m >= 1e6 and self.steps >= 3:
+            return np.full_like(obs, np.nan), float("inf"), terminated, truncated, info
+        return obs, reward, terminated, truncated, info
+
+
+class _NaNTask(PendulumTask):
+    env_class = _NaNPendulumEnv
+
+
+def test_guard_matches_serial_and_spares_the_other_envs():
+    regime = [{"mass": [1e6], "length": [1.0]}, {"mass": [1.0], "length": [1.0]}]
+    serial, fused = both(_NaNTask(), regime=regime, num_envs=4, seed=2, history_length=2)
+    actions = random_actions(get_task("pendulum"), 8, 4)
+    with pytest.warns(RuntimeWarning, match="unstable"):
+        data_s, _ = drive(serial, actions)
+    with pytest.warns(RuntimeWarning, match="unstable"):
+        data_f, _ = drive(fused, actions)
+    assert_same(data_s, data_f)
+    heavy = data_f["physics", "mass"][:, 0] >= 1e6
+    assert heavy.any() and (~heavy).any()
+    truncated = data_f["next", "truncated"].squeeze(-1)
+    assert truncated[heavy, 2].all() and not truncated[~heavy].any()
+    assert fused.num_unstable == int(truncated.sum())
+    assert all(torch.isfinite(v).all() for v in data_f.values(True, True) if v.is_floating_point())
+
+
+def test_guard_on_a_blown_up_mujoco_sim():
+    env = make_env("halfcheetah", "extreme", num_envs=2, seed=0, backend="fused", history_length=2)
+    td = env.reset()
+    unwrap_mujoco_env(env._handles[1]).data.qvel[:] = 1e12
+    with pytest.warns(RuntimeWarning, match="1 of 2 envs"):
+        out = env.step(td.set("action", torch.zeros(2, 6)))
+    assert out["next", "truncated"].squeeze(-1).tolist() == [False, True]
+    assert torch.equal(out["next", "observation"][1], td["observation"][1])
+    assert out["next", "reward"][1].item() == 0.0 and torch.isfinite(out["next", "observation"]).all()
+
+
+# ---------------------------------------------------------------------- collectors, errors
+def test_collector_gives_the_serial_data():
+    task = short_task("halfcheetah", 7)
+    weights = torch.randn(task.obs_dim, task.action_dim, generator=torch.Generator().manual_seed(0))
+    policy = TensorDictModule(lambda obs: torch.tanh(obs @ weights), in_keys=["observation"], out_keys=["action"])
+    batches = {}
+    for backend in ("serial", "fused"):
+        env = make_env(task, num_envs=2, seed=4, backend=backend, history_length=3)
+        collector = Collector(env, policy, frames_per_batch=20, total_frames=40)
+        batches[backend] = torch.cat([batch.clone() for batch in collector], 1)
+        collector.shutdown()
+    assert batches["fused"].shape == (2, 20)
+    assert_same(batches["serial"], batches["fused"])
+    assert batches["fused"]["next", "truncated"].any()
+
+
+def test_backend_errors():
+    with pytest.raises(ValueError, match="valid backends: serial, parallel, fused"):
+        make_env("pendulum", backend="threads")
+    with pytest.raises(ValueError, match="contradicts"):
+        make_env("pendulum", parallel=True, backend="fused")
+    with pytest.raises(ValueError, match="num_envs"):
+        FusedTaskEnv("pendulum", num_envs=0)
+    with pytest.raises(ValueError, match="history_length"):
+        FusedTaskEnv("pendulum", history_length=-1)
+    dmc = [name for name in task_names() if name.startswith("dmc_")]
+    if dmc:
+        with pytest.raises(ValueError, match="backend 'serial' or 'parallel'"):
+            make_env(dmc[0], backend="fused")

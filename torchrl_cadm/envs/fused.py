@@ -85,6 +85,7 @@ class FusedTaskEnv(EnvBase):
         self._sims = [task.gym_env(handle) for handle in self._handles]
         self._check_unstable = type(task).unstable is not Task.unstable
         self._last_obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)  # the guard's last finite obs
+        self._last_source = [None]  # a mutable slot: Module attribute assignment is slow on the hot path
         self._physics = {
             name: torch.zeros(num_envs, *task.parameter_shape(name)) for name in task.parameter_names
         }
@@ -151,7 +152,7 @@ class FusedTaskEnv(EnvBase):
                 values = torch.as_tensor(np.stack([drawn[i][name] for i in drawn]), dtype=torch.float32)
                 self._physics[name] = self._physics[name].index_put((index,), values)
         obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
-        self._last_obs = obs
+        self._last_obs[:] = obs
         done = torch.zeros(n, 1, dtype=torch.bool)
         step_count = None if tensordict is None else tensordict.get("step_count", None)
         if step_count is None:
@@ -194,7 +195,7 @@ class FusedTaskEnv(EnvBase):
         if unstable.any() or not np.isfinite(obs.sum() + reward.sum()):
             bad = unstable | ~np.isfinite(obs).all(-1) | ~np.isfinite(reward)
             self._guard(bad, obs, reward, truncated)
-        self._last_obs = obs
+        self._last_obs[:] = obs  # in place: a Module attribute assignment costs more than the copy
         next_obs = torch.from_numpy(obs)
         step_count = tensordict.get("step_count").cpu().reshape(n, 1) + 1
         terminated_t = torch.from_numpy(terminated).unsqueeze(-1)
@@ -211,6 +212,7 @@ class FusedTaskEnv(EnvBase):
         }
         if self.history_length:
             source["history"] = self._next_history(tensordict, action, next_obs)
+        self._last_source[0] = source  # the plain dicts, for the fast step_mdp of step_and_maybe_reset
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
     def _guard(self, bad: np.ndarray, obs: np.ndarray, reward: np.ndarray, truncated: np.ndarray) -> None:
@@ -251,9 +253,11 @@ class FusedTaskEnv(EnvBase):
         """``EnvBase.step`` without the generic post-processing ``_step`` output does not need (complete done
         keys, right shapes); partial steps (``"_step"``) and preset ``"next"`` entries take the generic path."""
         if "_step" in tensordict.keys() or "next" in tensordict.keys():
-            return super().step(tensordict)
+            tensordict = super().step(tensordict)
+            self._last_source[0] = None  # the generic path may have changed what _step returned
+            return tensordict
         self._assert_tensordict_shape(tensordict)
-        tensordict.set("next", self._step(tensordict))
+        tensordict._set_str("next", self._step(tensordict), validated=True, inplace=False)
         return tensordict
 
     def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
@@ -265,8 +269,14 @@ class FusedTaskEnv(EnvBase):
         next_td = tensordict.get("next")
         # step_mdp: the next entries (reward aside) become the root, with new nested containers; the other root
         # entries (action, policy outputs, collector keys) are kept, as TorchRL's env._step_mdp does
-        source = {key: value.copy() if isinstance(value, TensorDictBase) else value
-                  for key, value in next_td.items() if key != "reward"}
+        last = self._last_source[0]
+        self._last_source[0] = None
+        if last is not None:
+            source = {key: dict(value) if isinstance(value, dict) else value
+                      for key, value in last.items() if key != "reward"}
+        else:  # the generic step path ran
+            source = {key: value.copy() if isinstance(value, TensorDictBase) else value
+                      for key, value in next_td.items() if key != "reward"}
         for key, value in tensordict.items():
             if key not in source and key not in ("next", "_reset"):
                 source[key] = value.copy() if isinstance(value, TensorDictBase) else value

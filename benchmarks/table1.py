@@ -81,11 +81,18 @@ def aggregate(files: list[str], select: str = "best") -> dict:
     Runs are grouped by preset and by any override of it (see :func:`protocol_name`): protocols never mix.
     """
     groups: dict = defaultdict(lambda: {"runs": [], "departures": set(), "values": defaultdict(list)})
+    runs: dict[str, tuple[str, dict]] = {}
     for path in files:
         with open(path) as f:
             run = json.load(f)
         if not run.get("summary") or run.get("status") != "complete":
             continue  # a run still going, interrupted, or never evaluated
+        name = _run_name(run)
+        if name in runs:  # the same run twice (a run dir and its copy): count it once
+            print(f"note: {path} repeats {runs[name][0]}; counted once", file=sys.stderr)
+            continue
+        runs[name] = (path, run)
+    for path, run in runs.values():
         group = groups[protocol_name(run)]
         group["runs"].append({"file": os.path.relpath(path, ROOT), "method": run["method"], "task": run["task"],
                               "seed": run["seed"], "status": run["status"],
@@ -160,14 +167,25 @@ def sweep(methods: list[str], tasks: list[str], seeds: list[str], preset: str, r
     return [root]
 
 
+def _run_name(run: dict) -> str:
+    """``<method>-<task>-<preset>[-<hash of its overrides>]-s<seed>``: one name per method, task, protocol, seed."""
+    import hashlib
+
+    protocol = protocol_name(run)
+    tag = "" if protocol == run["preset"] else "-" + hashlib.sha1(protocol.encode()).hexdigest()[:8]
+    return f"{run['method']}-{run['task']}-{run['preset']}{tag}-s{run['seed']}"
+
+
 def copy_results(files: list[str], dest: str) -> list[str]:
-    """Copy each run's ``results.json`` to ``dest/<method>-<task>-<preset>-s<seed>.json``."""
+    """Copy each run's ``results.json`` to ``dest/<run name>.json`` (see :func:`_run_name`)."""
     os.makedirs(dest, exist_ok=True)
     out = []
     for path in files:
         with open(path) as f:
             run = json.load(f)
-        target = os.path.join(dest, f"{run['method']}-{run['task']}-{run['preset']}-s{run['seed']}.json")
+        if run.get("status") != "complete":
+            continue
+        target = os.path.join(dest, _run_name(run) + ".json")
         if os.path.abspath(path) != os.path.abspath(target):
             shutil.copyfile(path, target)
         out.append(target)

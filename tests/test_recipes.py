@@ -243,10 +243,14 @@ def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
     running = json.loads((tmp_path / "running.json").read_text())
     (tmp_path / "running.json").write_text(json.dumps({**running, "status": "running"}))  # left out
     _fake_run(tmp_path / "c.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-1], [-1], extra=["protocol.num_envs=4"])
+    (tmp_path / "copy").mkdir()
+    (tmp_path / "copy" / "a.json").write_text((tmp_path / "a.json").read_text())  # the same run twice
     out = table1.main([str(tmp_path), "--out", str(tmp_path / "t1")])
     cell = out["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]
     assert (cell["mean"], cell["std"], cell["n"]) == (-600.0, 100.0, 2)
     assert cell["paper"] == [-593.7, 48.6]
+    copied = table1.copy_results(table1.find_results([str(tmp_path)]), str(tmp_path / "kept"))
+    assert len(set(copied)) == 3  # distinct names per method / task / protocol / seed
     final = table1.main([str(tmp_path), "--select", "final", "--out", str(tmp_path / "t2")])
     assert final["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["mean"] == -300.0
     assert out["tables"]["cpu + protocol.num_envs=4"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["n"] == 1

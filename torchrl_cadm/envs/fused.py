@@ -23,6 +23,10 @@ from torchrl_cadm.envs.randomize import regime_corners, sample_parameters
 _HISTORY_ENTRIES = ("observation_delta", "action", "mask")
 
 
+def _np(tensor: torch.Tensor) -> np.ndarray:
+    return tensor.detach().cpu().numpy()
+
+
 class FusedTaskEnv(EnvBase):
     """``num_envs`` randomized simulators of a gymnasium-based task, fused into one batched TorchRL env.
 
@@ -123,6 +127,9 @@ class FusedTaskEnv(EnvBase):
     def _out(self, tensor: torch.Tensor) -> torch.Tensor:
         return tensor if self._on_cpu else tensor.to(self.device)
 
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return self._out(torch.from_numpy(array))
+
     def _physics_td(self) -> dict:
         # fresh tensors each time: TorchRL may write partial-reset data into returned tensors in place
         return {name: self._out(value.clone()) for name, value in self._physics.items()}
@@ -196,22 +203,22 @@ class FusedTaskEnv(EnvBase):
             bad = unstable | ~np.isfinite(obs).all(-1) | ~np.isfinite(reward)
             self._guard(bad, obs, reward, truncated)
         self._last_obs[:] = obs  # in place: a Module attribute assignment costs more than the copy
-        next_obs = torch.from_numpy(obs)
-        step_count = tensordict.get("step_count").cpu().reshape(n, 1) + 1
-        terminated_t = torch.from_numpy(terminated).unsqueeze(-1)
-        truncated_t = torch.from_numpy(truncated).unsqueeze(-1) | (step_count >= self.max_steps)
+        # the rest in numpy (cheaper per call than torch on these small arrays), wrapped without copies
+        step_count = _np(tensordict.get("step_count")).reshape(n, 1) + 1
+        terminated = terminated[:, None]
+        truncated = truncated[:, None] | (step_count >= self.max_steps)
         source = {
-            "observation": self._out(next_obs),
-            "reward": self._out(torch.from_numpy(reward).unsqueeze(-1)),
-            "terminated": self._out(terminated_t),
-            "truncated": self._out(truncated_t),
-            "done": self._out(terminated_t | truncated_t),
+            "observation": self._tensor(obs),
+            "reward": self._tensor(reward[:, None]),
+            "terminated": self._tensor(terminated),
+            "truncated": self._tensor(truncated),
+            "done": self._tensor(terminated | truncated),
             "physics": self._physics_td(),
-            "step_count": self._out(step_count),
-            "is_init": self._out(torch.zeros(n, 1, dtype=torch.bool)),
+            "step_count": self._tensor(step_count),
+            "is_init": self._tensor(np.zeros((n, 1), dtype=bool)),
         }
         if self.history_length:
-            source["history"] = self._next_history(tensordict, action, next_obs)
+            source["history"] = self._next_history(tensordict, action, obs)
         self._last_source[0] = source  # the plain dicts, for the fast step_mdp of step_and_maybe_reset
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
@@ -229,23 +236,22 @@ class FusedTaskEnv(EnvBase):
         reward[bad] = 0.0
         truncated |= bad
 
-    def _next_history(self, tensordict: TensorDictBase, action: torch.Tensor, next_obs: torch.Tensor) -> dict:
+    def _next_history(self, tensordict: TensorDictBase, action: torch.Tensor, next_obs: np.ndarray) -> dict:
         """Shift the input history by one transition and append ``(s' - s, a)`` (as ``TransitionHistory``)."""
         n, k, task = self.num_envs, self.history_length, self.task
-        obs = tensordict.get("observation").cpu()
+        obs = _np(tensordict.get("observation"))
         history = tensordict.get("history", None)
         if history is None:
-            delta = torch.zeros(n, k, task.obs_dim)
-            hist_action = torch.zeros(n, k, task.action_dim)
-            mask = torch.zeros(n, k, dtype=torch.bool)
+            delta = np.zeros((n, k, task.obs_dim), dtype=np.float32)
+            hist_action = np.zeros((n, k, task.action_dim), dtype=np.float32)
+            mask = np.zeros((n, k), dtype=bool)
         else:
-            delta, hist_action, mask = (history.get(key).cpu() for key in _HISTORY_ENTRIES)
-        new_delta = (next_obs - obs).to(torch.float32).unsqueeze(-2)
-        new_action = action.detach().cpu().to(torch.float32).reshape(n, 1, task.action_dim)
+            delta, hist_action, mask = (_np(history.get(key)) for key in _HISTORY_ENTRIES)
+        new_action = _np(action).astype(np.float32).reshape(n, 1, task.action_dim)
         return self._history_td(
-            torch.cat([delta[:, 1:], new_delta], dim=1),
-            torch.cat([hist_action[:, 1:], new_action], dim=1),
-            torch.cat([mask[:, 1:], torch.ones(n, 1, dtype=torch.bool)], dim=1),
+            self._tensor(np.concatenate([delta[:, 1:], (next_obs - obs)[:, None]], axis=1)),
+            self._tensor(np.concatenate([hist_action[:, 1:], new_action], axis=1)),
+            self._tensor(np.concatenate([mask[:, 1:], np.ones((n, 1), dtype=bool)], axis=1)),
         )
 
     # ------------------------------------------------------------------ fast paths

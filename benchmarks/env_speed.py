@@ -10,7 +10,12 @@ median wall time is reported (and the minimum, the least disturbed round, under 
 * ``make_env``   -- ``make_env(num_envs=1)``: + ``SerialEnv`` + ``TransitionHistory(10)`` + ``StepCounter``
   + ``InitTracker``;
 * ``batched``    -- ``make_env(num_envs=--batch)`` stepping ``steps / batch`` batched steps (the per-batch costs
-  of history and step counting are shared), reported as env steps per second.
+  of history and step counting are shared), reported as env steps per second;
+* ``fused`` / ``fused_batched`` -- the same two with ``backend="fused"`` (:class:`~torchrl_cadm.envs.FusedTaskEnv`:
+  the whole stack in one hand-written batched step; gymnasium-based tasks only, ``null`` for dm_control).
+
+``steps_per_s`` and ``overhead`` are those of ``make_env``'s default backend (``default_backend``); the other
+backends' numbers are extra fields (``fused_*``, ``*_overhead`` per env step against ``bare``).
 
 TorchRL envs are stepped with ``step_and_maybe_reset`` (the collectors' path). One JSON line per task is
 printed (``task``, ``steps_per_s``, ``bare_steps_per_s``, ``overhead`` = time ratio - 1, plus the
@@ -59,7 +64,7 @@ def _bare_runner(task, actions: np.ndarray, episode: int):
                     env.reset()
 
         return run
-    env = task.make_gym_env()
+    env = task.make_gym_env() if hasattr(task, "make_gym_env") else task.gym_env(task.make_base_env())
     env.reset(seed=0)
 
     def run():
@@ -75,6 +80,8 @@ def _bare_runner(task, actions: np.ndarray, episode: int):
 def _torchrl_runner(env, actions: torch.Tensor):
     """A closure stepping a TorchRL env; ``actions`` is ``[T, *env.action_spec.shape]``."""
     env.set_seed(0)
+    if env.action_spec.dtype != actions.dtype:  # discrete tasks: one-hot actions
+        actions = torch.nn.functional.one_hot(actions.argmax(-1), actions.shape[-1]).to(env.action_spec.dtype)
 
     def run():
         td = env.reset()
@@ -96,16 +103,23 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1.0, 1.0, size=(steps, task.action_dim)).astype(np.float32)
     t_actions = torch.as_tensor(actions)
+    if task.discrete:
+        actions = actions.argmax(-1)
     episode = task.episode_length
+    batched_actions = t_actions[: steps // batch * batch].view(-1, batch, task.action_dim)
     runners = {
         "bare": _bare_runner(task, actions, episode),
         "torchrl": _torchrl_runner(task.make_base_env(), t_actions),
         "single": _torchrl_runner(make_single_env(task, "train"), t_actions),
         "make_env": _torchrl_runner(make_env(task, "train", num_envs=1, seed=0), t_actions[:, None]),
-        "batched": _torchrl_runner(
-            make_env(task, "train", num_envs=batch, seed=0), t_actions[: steps // batch * batch].view(-1, batch, task.action_dim)
-        ),
+        "batched": _torchrl_runner(make_env(task, "train", num_envs=batch, seed=0), batched_actions),
     }
+    fused = task.gym_id is not None
+    if fused:
+        runners["fused"] = _torchrl_runner(make_env(task, "train", num_envs=1, seed=0, backend="fused"),
+                                           t_actions[:, None])
+        runners["fused_batched"] = _torchrl_runner(
+            make_env(task, "train", num_envs=batch, seed=0, backend="fused"), batched_actions)
     for run in runners.values():  # warm-up
         _time(run)
     times = {k: [] for k in runners}
@@ -113,6 +127,15 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
         for key, run in runners.items():
             times[key].append(_time(run))
     med = {k: statistics.median(v) for k, v in times.items()}
+    env_steps = {k: steps // batch * batch if k.endswith("batched") else steps for k in runners}
+    per_step = {k: med[k] / env_steps[k] for k in runners}
+
+    def overhead(key):
+        return round(per_step[key] / per_step["bare"] - 1.0, 3) if key in per_step else None
+
+    def rate(key):
+        return round(1.0 / per_step[key], 1) if key in per_step else None
+
     out = {
         "task": name,
         "steps_per_s": round(steps / med["make_env"], 1),
@@ -121,14 +144,22 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
         "torchrl_bare_steps_per_s": round(steps / med["torchrl"], 1),
         "overhead_vs_torchrl_bare": round(med["make_env"] / med["torchrl"] - 1.0, 3),
         "single_env_steps_per_s": round(steps / med["single"], 1),
-        f"batched_{batch}_env_steps_per_s": round(steps // batch * batch / med["batched"], 1),
-        "us_per_env_step": {k: round(1e6 * v / steps, 1) for k, v in med.items()},
-        "min_us_per_env_step": {k: round(1e6 * min(v) / steps, 1) for k, v in times.items()},
+        f"batched_{batch}_env_steps_per_s": rate("batched"),
+        "default_backend": "serial",
+        f"batched_{batch}_overhead": overhead("batched"),
+        "fused_steps_per_s": rate("fused"),
+        "fused_overhead": overhead("fused"),
+        f"fused_batched_{batch}_env_steps_per_s": rate("fused_batched"),
+        f"fused_batched_{batch}_overhead": overhead("fused_batched"),
+        "us_per_env_step": {k: round(1e6 * v, 1) for k, v in per_step.items()},
+        "min_us_per_env_step": {k: round(1e6 * min(v) / env_steps[k], 1) for k, v in times.items()},
         "steps": steps,
         "repeats": repeats,
     }
     if profile:
         out["profile_make_env"] = _profile(runners["make_env"])
+        if fused:
+            out["profile_fused"] = _profile(runners["fused"])
     return out
 
 
@@ -162,7 +193,7 @@ def main(argv=None) -> list[dict]:
         warnings.simplefilter("ignore")
         for name in args.tasks:
             row = bench_task(name, args.steps, args.repeats, args.profile, args.batch)
-            print(json.dumps({k: v for k, v in row.items() if k != "profile_make_env"}), flush=True)
+            print(json.dumps({k: v for k, v in row.items() if not k.startswith("profile_")}), flush=True)
             results.append(row)
     meta = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -277,3 +277,16 @@ def test_registered_method_plugs_into_the_loop_with_its_options(tmp_path):
         methods._METHODS.pop(spec.name)
     assert seen["options"] == {"inner_steps": 2, "inner_lr": 0.5}  # preset default, then the user's value
     assert out["method_label"] == "Toy" and out["status"] == "complete"
+
+
+def test_evaluation_resets_the_planner_inside_the_policy():
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.training.evaluate import reset_planners
+    from torchrl_cadm.training.methods import get_method
+
+    cfg = resolve_config({"task": "pendulum", "method": "cadm_vanilla", "preset": "tiny", "planner": {"type": "cem"}})
+    spec = get_method("cadm_vanilla")
+    parts = spec.build(spec, get_task("pendulum"), cfg)
+    planner = parts.policy[-1]
+    planner._prev_mean = torch.ones(1)
+    assert reset_planners(parts.policy) == 1 and planner._prev_mean is None

@@ -127,7 +127,15 @@ def evaluate(env: EnvBase, layout: Sequence[tuple[str, int, dict]], policy, *, s
         on_step: progress callback.
     """
     env.set_seed(seed)
-    reset = getattr(policy, "reset", None)
-    if callable(reset):
-        reset()
+    reset_planners(policy)
     return summarize(run_episodes(env, policy, max_steps, on_step), layout)
+
+
+def reset_planners(policy) -> int:
+    """Call ``reset()`` on every planner inside ``policy`` (forget warm starts); returns how many were reset."""
+    from torchrl.modules.planners import MPCPlannerBase
+
+    planners = [m for m in policy.modules() if isinstance(m, MPCPlannerBase) and callable(getattr(m, "reset", None))]
+    for planner in planners:
+        planner.reset()
+    return len(planners)

@@ -171,7 +171,7 @@ def test_guard_matches_serial_and_spares_the_other_envs():
 def test_guard_on_a_blown_up_mujoco_sim():
     env = make_env("halfcheetah", "extreme", num_envs=2, seed=0, backend="fused", history_length=2)
     td = env.reset()
-    unwrap_mujoco_env(env._handles[1]).data.qvel[:] = 1e12
+    unwrap_mujoco_env(env.handles[1]).data.qvel[:] = 1e12
     with pytest.warns(RuntimeWarning, match="1 of 2 envs"):
         out = env.step(td.set("action", torch.zeros(2, 6)))
     assert out["next", "truncated"].squeeze(-1).tolist() == [False, True]
@@ -193,6 +193,14 @@ def test_collector_gives_the_serial_data():
     assert batches["fused"].shape == (2, 20)
     assert_same(batches["serial"], batches["fused"])
     assert batches["fused"]["next", "truncated"].any()
+
+
+def test_max_steps_sets_the_truncation_limit():
+    env = make_env("pendulum", num_envs=2, seed=0, backend="fused", history_length=0)
+    assert env.max_steps == get_task("pendulum").episode_length
+    env.max_steps = 3
+    td = env.rollout(3, break_when_any_done=False)
+    assert td["next", "truncated"].squeeze(-1).tolist() == [[False, False, True]] * 2
 
 
 def test_backend_errors():

@@ -49,6 +49,10 @@ class FusedTaskEnv(EnvBase):
         device: device of the outputs (the simulators run on the CPU).
         history_length: K of the transition history (0: no history keys).
 
+    Attributes:
+        max_steps: the truncation limit (``task.episode_length``; may be changed between episodes).
+        num_unstable: how many env steps the instability guard has truncated.
+
     Raises:
         ValueError: unknown task or regime, a task without a gymnasium simulator, bad ``num_envs`` /
             ``history_length``.
@@ -93,6 +97,11 @@ class FusedTaskEnv(EnvBase):
         self._physics = {
             name: torch.zeros(num_envs, *task.parameter_shape(name)) for name in task.parameter_names
         }
+
+    @property
+    def handles(self) -> tuple:
+        """The simulators' bare TorchRL wrappers (what ``task.set_physics`` / ``task.np_random`` take), one per env."""
+        return tuple(self._handles)
 
     # ------------------------------------------------------------------ specs
     def _copy_specs(self, regime) -> None:

@@ -2,7 +2,6 @@
 
 import warnings
 
-import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
@@ -10,18 +9,11 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_cadm.envs import FusedTaskEnv, get_task, make_env, task_names
-from torchrl_cadm.envs.classic import PendulumTask, RandomPendulumEnv
 from torchrl_cadm.envs.mujoco.gym_envs import unwrap_mujoco_env
 
+from test_envs_core import _BlowUpTask  # pendulum whose state turns NaN on step 3 when the mass is >= 1e6
+
 GYM_TASKS = ["cartpole", "pendulum", "halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid"]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def short_task(name: str, episode_length: int):
@@ -132,28 +124,9 @@ def test_partial_reset_keeps_the_other_envs():
 
 
 # ---------------------------------------------------------------------- instability guard
-class _NaNPendulumEnv(RandomPendulumEnv):
-    """NaN state and infinite reward from the third step of an episode when the mass is >= 1e6."""
-
-    def reset(self, **kwargs):
-        self.steps = 0
-        return super().reset(**kwargs)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = super().step(action)
-        self.steps += 1
-        if self.m >= 1e6 and self.steps >= 3:
-            return np.full_like(obs, np.nan), float("inf"), terminated, truncated, info
-        return obs, reward, terminated, truncated, info
-
-
-class _NaNTask(PendulumTask):
-    env_class = _NaNPendulumEnv
-
-
 def test_guard_matches_serial_and_spares_the_other_envs():
     regime = [{"mass": [1e6], "length": [1.0]}, {"mass": [1.0], "length": [1.0]}]
-    serial, fused = both(_NaNTask(), regime=regime, num_envs=4, seed=2, history_length=2)
+    serial, fused = both(_BlowUpTask(), regime=regime, num_envs=4, seed=2, history_length=2)
     actions = random_actions(get_task("pendulum"), 8, 4)
     with pytest.warns(RuntimeWarning, match="unstable"):
         data_s, _ = drive(serial, actions)

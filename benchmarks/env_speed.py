@@ -14,6 +14,9 @@ median wall time is reported (and the minimum, the least disturbed round, under 
 * ``fused`` / ``fused_batched`` -- the same two with ``backend="fused"`` (:class:`~torchrl_cadm.envs.FusedTaskEnv`:
   the whole stack in one hand-written batched step; gymnasium-based tasks only, ``null`` for dm_control).
 
+* ``bare_batched`` -- ``--batch`` bare simulators stepped in turn in one Python loop (the floor for any batched
+  env: many simulators step slower than one, cache effects that the single ``bare`` loop hides).
+
 ``steps_per_s`` and ``overhead`` are those of ``make_env``'s default backend (``default_backend``); the other
 backends' numbers are extra fields (``fused_*``, ``*_overhead`` per env step against ``bare``).
 
@@ -50,22 +53,30 @@ from torchrl_cadm.envs import get_task, make_env, make_single_env  # noqa: E402
 DEFAULT_TASKS = ["halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid", "dmc_cheetah_run", "dmc_walker_walk"]
 
 
-def _bare_runner(task, actions: np.ndarray, episode: int):
-    """A closure stepping the bare simulator through ``actions``."""
+def _bare_env(task, seed: int):
+    """The bare simulator: the gymnasium env (``task.make_gym_env()`` or the one in the base env), or the
+    dm_control suite env."""
     if task.name.startswith("dmc_"):
         from dm_control import suite
 
-        env = suite.load(task.domain, task.task, task_kwargs={"random": 0})
+        return suite.load(task.domain, task.task, task_kwargs={"random": seed})
+    env = task.make_gym_env() if hasattr(task, "make_gym_env") else task.gym_env(task.make_base_env())
+    env.reset(seed=seed)
+    return env
+
+
+def _bare_runner(task, actions: np.ndarray, episode: int):
+    """A closure stepping the bare simulator through ``actions``."""
+    env = _bare_env(task, 0)
+    if task.name.startswith("dmc_"):
 
         def run():
             env.reset()
-            for i, a in enumerate(actions):
+            for a in actions:
                 if env.step(a).last():
                     env.reset()
 
         return run
-    env = task.make_gym_env() if hasattr(task, "make_gym_env") else task.gym_env(task.make_base_env())
-    env.reset(seed=0)
 
     def run():
         env.reset()
@@ -73,6 +84,27 @@ def _bare_runner(task, actions: np.ndarray, episode: int):
             env.step(a)
             if (i + 1) % episode == 0:
                 env.reset()
+
+    return run
+
+
+def _bare_batched_runner(task, actions: np.ndarray, episode: int):
+    """A closure stepping ``actions.shape[1]`` bare simulators in turn (``actions``: ``[T, num, ...]``): the least
+    any batched env does; many simulators step slower than one (cache), which the single ``bare`` loop hides."""
+    envs = [_bare_env(task, seed) for seed in range(actions.shape[1])]
+    dmc = task.name.startswith("dmc_")
+
+    def run():
+        for env in envs:
+            env.reset()
+        for t, row in enumerate(actions):
+            for env, a in zip(envs, row):
+                out = env.step(a)
+                if dmc and out.last():
+                    env.reset()
+            if not dmc and (t + 1) % episode == 0:
+                for env in envs:
+                    env.reset()
 
     return run
 
@@ -109,6 +141,8 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
     batched_actions = t_actions[: steps // batch * batch].view(-1, batch, task.action_dim)
     runners = {
         "bare": _bare_runner(task, actions, episode),
+        "bare_batched": _bare_batched_runner(task, actions[: steps // batch * batch].reshape(
+            -1, batch, *actions.shape[1:]), episode),
         "torchrl": _torchrl_runner(task.make_base_env(), t_actions),
         "single": _torchrl_runner(make_single_env(task, "train"), t_actions),
         "make_env": _torchrl_runner(make_env(task, "train", num_envs=1, seed=0), t_actions[:, None]),
@@ -129,6 +163,9 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
     med = {k: statistics.median(v) for k, v in times.items()}
     env_steps = {k: steps // batch * batch if k.endswith("batched") else steps for k in runners}
     per_step = {k: med[k] / env_steps[k] for k in runners}
+
+    def vs_bare_batched(key):
+        return round(per_step[key] / per_step["bare_batched"] - 1.0, 3) if key in per_step else None
 
     def overhead(key):
         return round(per_step[key] / per_step["bare"] - 1.0, 3) if key in per_step else None
@@ -151,6 +188,9 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
         "fused_overhead": overhead("fused"),
         f"fused_batched_{batch}_env_steps_per_s": rate("fused_batched"),
         f"fused_batched_{batch}_overhead": overhead("fused_batched"),
+        f"bare_batched_{batch}_steps_per_s": rate("bare_batched"),
+        f"batched_{batch}_overhead_vs_bare_batched": vs_bare_batched("batched"),
+        f"fused_batched_{batch}_overhead_vs_bare_batched": vs_bare_batched("fused_batched"),
         "us_per_env_step": {k: round(1e6 * v, 1) for k, v in per_step.items()},
         "min_us_per_env_step": {k: round(1e6 * min(v) / env_steps[k], 1) for k, v in times.items()},
         "steps": steps,

@@ -3,8 +3,8 @@
 ``make_env(backend="serial")`` composes TorchRL pieces (``SerialEnv`` of ``GymWrapper`` + ``RandomizePhysics`` +
 ``InstabilityGuard``, then ``TransitionHistory``, ``StepCounter``, ``InitTracker``); each piece costs a
 TensorDict round trip per step. :class:`FusedTaskEnv` holds the ``num_envs`` gymnasium simulators in-process,
-steps them in one Python loop into preallocated numpy arrays and does the randomization, the instability
-guard, the history, the step counting and ``is_init`` with batch tensor ops, building one TensorDict per
+steps them in one Python loop into numpy arrays and does the randomization, the instability
+guard, the history, the step counting and ``is_init`` with batched numpy ops, building one TensorDict per
 batch step. Keys, shapes, dtypes, specs and (for the same seed and actions) every value equal ``make_env``'s.
 """
 

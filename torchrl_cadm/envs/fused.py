@@ -24,7 +24,11 @@ _HISTORY_ENTRIES = ("observation_delta", "action", "mask")
 
 
 def _np(tensor: torch.Tensor) -> np.ndarray:
-    return tensor.detach().cpu().numpy()
+    """The tensor's numpy view (half the cost of ``detach().cpu().numpy()`` for plain CPU tensors)."""
+    try:
+        return tensor.numpy()
+    except (RuntimeError, TypeError):  # requires grad, or not on the CPU
+        return tensor.detach().cpu().numpy()
 
 
 class FusedTaskEnv(EnvBase):

@@ -21,14 +21,12 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import platform
-import shlex
-import subprocess
 import tempfile
-import time
 from collections.abc import Mapping, Sequence
 
 import torch
+
+from torchrl_cadm.metadata import run_metadata  # noqa: F401  (re-exported for the loop)
 
 CONFIG_NAME = "config.yaml"
 RESULTS_NAME = "results.json"
@@ -101,35 +99,6 @@ def _json_default(obj):
     if hasattr(obj, "item"):
         return obj.item()
     return str(obj)
-
-
-def _git_commit() -> str:
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10,
-                             check=True)
-        return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def run_metadata(argv: Sequence[str], start_time: float) -> dict:
-    """Command, git commit, UTC date, machine, torch version and wall time of a run (for ``results.json``).
-
-    Args:
-        argv: the command line (``sys.argv``).
-        start_time: ``time.time()`` at the start of the run.
-    """
-    return {
-        "command": "python " + " ".join(shlex.quote(a) for a in argv),
-        "git_commit": _git_commit(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "torch_version": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "wall_time_s": round(time.time() - start_time, 3),
-    }
 
 
 def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") -> None:

@@ -11,7 +11,9 @@ Launch a sweep first (hydra multirun, one job after the other; ``--launcher`` pi
     python benchmarks/table1.py --sweep --methods vanilla_dm,stacked_dm,cadm_vanilla --tasks cartpole,pendulum \\
         --seeds 0,1,2 --preset cpu
 
-Writes ``benchmarks/results/table1.md`` and ``table1.json``. Each cell is the mean +- std over seeds of the
+Writes ``benchmarks/results/table1.md`` and ``table1.json``, with all seven model-based rows of the paper's Table 1
+(Vanilla DM, Stacked DM, GrBAL, ReBAL, PE-TS, Vanilla + CaDM, PE-TS + CaDM; a row without runs shows the paper's
+value only). Each cell is the mean +- std over seeds of the
 return at the selected iteration (``--select best``: the iteration with the highest train-regime return, the
 paper's model selection; ``final``: the last iteration), with the number of seeds and the paper's published
 value. Runs of different presets are never mixed: one table per preset, each saying whether it is the paper's
@@ -43,6 +45,8 @@ from torchrl_cadm.training.methods import get_method  # noqa: E402
 from torchrl_cadm.training.published import TABLE1  # noqa: E402
 
 ROW_ORDER = ("Vanilla DM", "Stacked DM", "GrBAL", "ReBAL", "PE-TS", "Vanilla + CaDM", "PE-TS + CaDM")
+#: the registered method of each row, in ``ROW_ORDER``
+TABLE1_METHODS = ("vanilla_dm", "stacked_dm", "grbal", "rebal", "pets", "cadm_vanilla", "cadm_pets")
 REGIMES = ("train", "moderate", "extreme")
 DEFAULT_RUNS = os.path.join(HERE, "results", "table1_runs")
 
@@ -138,12 +142,15 @@ def _markdown_part(table: dict) -> list[str]:
         for task, rows in sorted(group["cells"].items()):
             lines += ["", f"### {task}", "", "| method | " + " | ".join(REGIMES) + " |",
                       "|---|" + "---|" * len(REGIMES)]
-            for label in sorted(rows, key=lambda r: ROW_ORDER.index(r) if r in ROW_ORDER else len(ROW_ORDER)):
+            # every Table 1 row (those without runs show the paper's value only), then any other method
+            labels = [*ROW_ORDER, *sorted(set(rows) - set(ROW_ORDER))]
+            for label in labels:
                 cells = []
                 for regime in REGIMES:
-                    c = rows[label].get(regime)
+                    c = rows.get(label, {}).get(regime)
                     if c is None:
-                        cells.append("-")
+                        paper = TABLE1.get(task, {}).get(label, {}).get(regime)
+                        cells.append(f"not run [{paper[0]:.1f} +- {paper[1]:.1f}]" if paper else "-")
                         continue
                     paper = f" [{c['paper'][0]:.1f} +- {c['paper'][1]:.1f}]" if c["paper"] else ""
                     cells.append(f"{c['mean']:.1f} +- {c['std']:.1f} (n={c['n']}){paper}")
@@ -201,7 +208,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", default=os.path.join(HERE, "results", "table1"), help="output path without suffix")
     parser.add_argument("--copy-to", default=None, help="copy the collected results.json files here")
     parser.add_argument("--sweep", action="store_true", help="launch the runs first (hydra multirun)")
-    parser.add_argument("--methods", default="vanilla_dm,stacked_dm,cadm_vanilla")
+    parser.add_argument("--methods", default=",".join(TABLE1_METHODS), help="methods to sweep (default: all seven rows)")
     parser.add_argument("--tasks", default="cartpole,pendulum")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--preset", default="cpu")

@@ -1,9 +1,12 @@
-"""Models: batched ensemble MLPs, normalizers, history encoders and the forward / backward dynamics."""
+"""Models: batched ensemble MLPs, normalizers, history encoders, the forward / backward dynamics
+and the GrBAL / ReBAL meta-RL models."""
 
 from torchrl_cadm.modules.context import ContextEncoder, StackedHistoryEncoder
 from torchrl_cadm.modules.dynamics import BackwardModel, CaDMWorldModel
 from torchrl_cadm.modules.ensemble import EnsembleLinear, EnsembleMLP, get_activation
+from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker
 from torchrl_cadm.modules.normalizer import Normalizer
+from torchrl_cadm.modules.rebal import ReBALDynamics, ReBALStateTracker
 
 __all__ = [
     "BackwardModel",
@@ -11,7 +14,11 @@ __all__ = [
     "ContextEncoder",
     "EnsembleLinear",
     "EnsembleMLP",
+    "GrBALDynamics",
+    "GrBALHistoryPacker",
     "Normalizer",
+    "ReBALDynamics",
+    "ReBALStateTracker",
     "StackedHistoryEncoder",
     "get_activation",
 ]

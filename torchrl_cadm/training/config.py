@@ -312,6 +312,11 @@ def validate_config(cfg: Mapping) -> None:
                  f"none")
     if cfg["resume"] is not None:
         _require(os.path.isdir(str(cfg["resume"])), f"resume={cfg['resume']!r} is not a run directory")
+    from torchrl_cadm.training.methods import get_method
+
+    spec = get_method(cfg["method"])
+    if spec.validate is not None:
+        spec.validate(cfg)
 
 
 def episode_length(cfg: Mapping) -> int:
@@ -341,9 +346,9 @@ def paper_departures(cfg: Mapping) -> list[str]:
     if paper["planner"]["type"] == "auto":
         paper["planner"]["type"] = "rs" if cfg["task"] in CLASSIC_TASKS else "cem"
     out = []
-    for group in ("protocol", "model", "planner"):
-        for key, value in cfg[group].items():
-            ref = paper[group].get(key)
+    for group in ("protocol", "model", "planner", "options"):
+        for key, value in (cfg.get(group) or {}).items():
+            ref = (paper.get(group) or {}).get(key)
             if group == "planner" and key in ("elites", "cem_iterations", "alpha") and cfg["planner"]["type"] == "rs":
                 continue  # unused by random shooting
             if _norm(value) != _norm(ref):

@@ -87,8 +87,10 @@ def _log(logger, values: Mapping[str, float], step: int) -> None:
             logger.log_scalar(name, float(value), step=step)
 
 
-def collect(env, policy, num_episodes: int, seed: int) -> tuple:
+def collect(env, policy, num_episodes: int, seed: int, exclude_keys: Sequence = ()) -> tuple:
     """``num_episodes`` complete episodes from ``env`` with a TorchRL ``Collector`` (``policy=None``: random).
+
+    ``exclude_keys`` are dropped from the returned steps (besides the next step's history and physics).
 
     Returns:
         ``(data, returns)``: the flat ``[frames]`` tensordict of steps and the ``[num_episodes]`` returns.
@@ -109,7 +111,7 @@ def collect(env, policy, num_episodes: int, seed: int) -> tuple:
     reward = data.get(("next", "reward")).reshape(-1).double()
     uniq, inv = torch.unique(ids, return_inverse=True)
     returns = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, reward)
-    data = data.exclude(*_DROP_KEYS)
+    data = data.exclude(*_DROP_KEYS, *exclude_keys)
     # one dtype across iterations: random one-hot actions come as int64, the planner's as float
     data.set("action", data.get("action").float())
     return data, returns
@@ -243,11 +245,13 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     collect_env = make_env(task, "train", num_envs=p["num_envs"], seed=cfg["seed"], device=device,
                            history_length=m["history_length"])
     set_episode_length(collect_env, steps)
+    _append_method_transforms(collect_env, parts)
     eval_env, layout = None, None
     if p["eval_episodes_per_corner"] > 0:
         eval_env, layout = make_eval_env(task, p["eval_regimes"], p["eval_episodes_per_corner"],
                                          history_length=m["history_length"], device=device)
         set_episode_length(eval_env, steps)
+        _append_method_transforms(eval_env, parts)
     status = "running"  # what results.json says while the run goes on
     bar = _Progress(bool(cfg["progress"]), p["iterations"], first, f"{cfg['method']}/{cfg['task']}")
 
@@ -267,7 +271,8 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             random_actions = it == 0 and bool(p["random_first_iteration"])
             bar.phase(f"collect ({'random' if random_actions else 'planner'})")
             data, ep_returns = collect(collect_env, None if random_actions else parts.policy,
-                                       p["episodes_per_iteration"], seed=cfg["seed"] * 100_003 + it)
+                                       p["episodes_per_iteration"], seed=cfg["seed"] * 100_003 + it,
+                                       exclude_keys=parts.exclude_keys)
             ids = data.get(TRAJ_KEY)
             data.set(TRAJ_KEY, ids + next_traj)
             next_traj += int(ids.max()) + 1
@@ -320,6 +325,12 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
                 f"{out['metadata']['wall_time_s']:.0f} s)"
         print(format_table(out["summary"], title), flush=True)
     return out
+
+
+def _append_method_transforms(env, parts) -> None:
+    """Append the method's own env transforms (fresh instances per env), if it has any."""
+    for transform in (parts.env_transforms() if parts.env_transforms is not None else ()):
+        env.append_transform(transform)
 
 
 def _write_outputs(run_dir: str, results: dict, cfg: Mapping) -> None:

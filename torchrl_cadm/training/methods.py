@@ -5,9 +5,10 @@ Every recipe runs the same loop (:func:`torchrl_cadm.training.loop.train`); what
 resolved config: the named modules (checkpointed and optimized together), the loss module given to
 ``fit_model``, the world model the planner drives, and the policy (context encoder, then planner).
 
-Methods shipped: ``vanilla_dm``, ``stacked_dm``, ``pets``, ``cadm_vanilla``, ``cadm_pets``. Later
-methods (GrBAL, ReBAL) register their own ``build`` with :func:`register_method`; a build may return any
-loss module with ``loss_*`` outputs and any model the planners accept (see ``planners/model_api.py``).
+Methods shipped: ``vanilla_dm``, ``stacked_dm``, ``pets``, ``cadm_vanilla``, ``cadm_pets`` here, ``grbal`` and
+``rebal`` in :mod:`torchrl_cadm.training.methods_meta`. Other methods register their own ``build`` with
+:func:`register_method`; a build may return any loss module with ``loss_*`` outputs and any model the planners
+accept (see ``planners/model_api.py``).
 
 Example:
     >>> sorted(method_names())[:2]
@@ -36,6 +37,9 @@ class MethodParts:
         world_model: the dynamics model the planner drives.
         encoder: a TensorDict module writing ``"context"`` from the history, or ``None``.
         policy: the TensorDict policy for collectors and evaluation (encoder, then planner).
+        env_transforms: ``None`` or a callable returning fresh transforms to append to every env the loop
+            makes (collection and evaluation), e.g. ReBAL's recurrent-state primer.
+        exclude_keys: keys of collected steps the replay buffer does not store (e.g. a recurrent state).
     """
 
     modules: dict[str, nn.Module]
@@ -43,6 +47,8 @@ class MethodParts:
     world_model: nn.Module
     encoder: nn.Module | None
     policy: nn.Module
+    env_transforms: Callable[[], list] | None = None
+    exclude_keys: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -58,6 +64,8 @@ class MethodSpec:
         encoder: ``"context"`` (CaDM), ``"stacked"`` (Stacked DM) or ``None``.
         backward: whether the loss has CaDM's backward terms.
         config_defaults: per-preset config overrides of this method (``{preset: {group: {key: value}}}``).
+        validate: ``None`` or ``validate(cfg)``, called on the resolved config before any work; raises a
+            :class:`ValueError` naming the bad value (e.g. an unknown ``options`` key).
     """
 
     name: str
@@ -68,6 +76,7 @@ class MethodSpec:
     encoder: str | None = None
     backward: bool = False
     config_defaults: Mapping = field(default_factory=dict)
+    validate: Callable[[Mapping], None] | None = None
 
 
 _METHODS: dict[str, MethodSpec] = {}
@@ -183,3 +192,5 @@ for _spec in (
                encoder="context", backward=True),
 ):
     register_method(_spec)
+
+from torchrl_cadm.training import methods_meta  # noqa: E402,F401  (registers grbal, rebal)

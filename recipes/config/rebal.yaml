@@ -1,0 +1,13 @@
+defaults:
+  - common
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+  - _self_
+
+method: rebal
+# null: the preset's value (torchrl_cadm/training/methods_meta.py REBAL_DEFAULTS); model.future_length is the
+# training segment length T
+options:
+  hidden_size: null   # LSTM units; paper 256 (cpu 64)
+  bptt_length: null   # truncated BPTT chunk; paper 100
+  burn_in: null       # leading segment steps left out of the loss (segments start mid-episode from a zero state)

@@ -31,8 +31,8 @@ import torch
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.libs.dm_control import DMControlEnv
 
-from torchrl_cadm.envs.base import check_regime, register_task
-from torchrl_cadm.envs.mujoco_tasks import _MassDampingTask, host_device
+from torchrl_cadm.envs.base import check_regime, host_device, register_task
+from torchrl_cadm.envs.mujoco_tasks import _MassDampingTask
 
 _MASS_DAMPING_REGIMES = {
     "train": [{"mass": [0.75, 0.85, 1.0, 1.15, 1.25], "damping": [0.75, 0.85, 1.0, 1.15, 1.25]}],

@@ -27,7 +27,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from torchrl_cadm.envs.base import Task, register_task
+from torchrl_cadm.envs.base import Task, host_device, register_task
 from torchrl_cadm.envs.mujoco import gym_envs as G
 from torchrl_cadm.envs.presets import TASK_PRESETS
 
@@ -47,18 +47,6 @@ def _scalar(name: str, value) -> float:
     if arr.size != 1 or not np.isfinite(arr).all() or float(arr.reshape(())) <= 0:
         raise ValueError(f"parameter {name!r} must be one positive finite multiplier, got {value!r}")
     return float(arr.reshape(()))
-
-
-def host_device(device: str | torch.device | None) -> torch.device | None:
-    """``None`` (device-less) for CPU, else the device: the argument for a simulator wrapper's ``device``.
-
-    Example:
-        >>> host_device("cpu") is None
-        True
-    """
-    if device is None or torch.device(device).type == "cpu":
-        return None
-    return torch.device(device)
 
 
 def _subtree(model, root: str) -> np.ndarray:

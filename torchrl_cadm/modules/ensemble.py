@@ -218,8 +218,9 @@ class EnsembleMLP(nn.Module):
         h = h.reshape(self.ensemble_size, -1, h.shape[-1])  # flatten once; later layers are plain baddbmm
         # without autograd the activation runs in place on the fresh layer output (no extra full-size tensor)
         act = self._activation_ if self._activation_ is not None and not h.requires_grad else self.activation
-        for layer in self.layers[1:]:
-            h = layer(act(h))
+        for i, layer in enumerate(self.layers):  # plain iteration: slicing a ModuleList builds a new one per call
+            if i:
+                h = layer(act(h))
         return h.reshape(self.ensemble_size, *batch, h.shape[-1])
 
     def weight_decay_loss(self) -> torch.Tensor:

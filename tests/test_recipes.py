@@ -38,7 +38,7 @@ def test_every_recipe_runs_end_to_end(tmp_path, method):
     assert out["iterations"][0]["random_actions"] and not out["iterations"][1]["random_actions"]
     on_disk = json.loads((run / "results.json").read_text())
     assert on_disk["summary"] == out["summary"]
-    for key in ("command", "git_commit", "date", "platform", "cpu_count", "torch_version", "wall_time_s"):
+    for key in ("command", "commit", "date", "platform", "cpu_count", "torch_version", "wall_time_s"):
         assert key in on_disk["metadata"]
     assert not on_disk["paper_protocol"] and on_disk["protocol_departures"]
     # per regime and per corner: train has 1 corner, moderate 2, one episode each

@@ -30,7 +30,7 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
         start_time: ``time.time()`` taken when the run started; wall time is measured up to this call.
 
     Returns:
-        a JSON-serializable dict with keys ``command``, ``git_commit``, ``git_dirty``, ``date`` (UTC, ISO 8601),
+        a JSON-serializable dict with keys ``command``, ``commit``, ``git_dirty``, ``date`` (UTC, ISO 8601),
         ``platform``, ``cpu_count``, ``torch_version``, ``torch_threads``, ``python_version`` and ``wall_time_s``.
 
     Example:
@@ -42,7 +42,7 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
     status = _git("status", "--porcelain", "--untracked-files=no")
     return {
         "command": "python " + " ".join(shlex.quote(a) for a in argv),
-        "git_commit": commit or "unknown",
+        "commit": commit or "unknown",
         "git_dirty": None if status is None else bool(status),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),

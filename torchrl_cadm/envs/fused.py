@@ -19,6 +19,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_cadm.envs.base import Task, get_task
 from torchrl_cadm.envs.randomize import regime_corners, sample_parameters
+from torchrl_cadm.envs.steppers import make_stepper
 
 _HISTORY_ENTRIES = ("observation_delta", "action", "mask")
 
@@ -95,7 +96,7 @@ class FusedTaskEnv(EnvBase):
         # their gymnasium envs are stepped directly
         self._handles = [task.make_base_env() for _ in range(num_envs)]
         self._sims = [task.gym_env(handle) for handle in self._handles]
-        self._check_unstable = type(task).unstable is not Task.unstable
+        self._stepper = make_stepper(task, self._handles, self._sims)
         self._last_obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)  # the guard's last finite obs
         self._last_source = [None]  # a mutable slot: Module attribute assignment is slow on the hot path
         self._physics = {
@@ -202,16 +203,8 @@ class FusedTaskEnv(EnvBase):
         commands = action.detach().cpu().numpy()
         if task.discrete:
             commands = commands.argmax(-1)
-        obs = np.empty((n, task.obs_dim), dtype=np.float32)
-        reward = np.empty(n, dtype=np.float32)
-        terminated = np.empty(n, dtype=bool)
-        truncated = np.empty(n, dtype=bool)
-        unstable = np.zeros(n, dtype=bool)
-        for i, sim in enumerate(self._sims):
-            obs[i], reward[i], terminated[i], truncated[i], _ = sim.step(
-                int(commands[i]) if task.discrete else commands[i])
-            if self._check_unstable:
-                unstable[i] = task.unstable(self._handles[i])
+        obs, reward, terminated, truncated, unstable = self._stepper.step(commands)
+        reward = np.asarray(reward, dtype=np.float32)  # as GymWrapper casts the float rewards
         if unstable.any() or not np.isfinite(obs.sum() + reward.sum()):
             bad = unstable | ~np.isfinite(obs).all(-1) | ~np.isfinite(reward)
             self._guard(bad, obs, reward, truncated)

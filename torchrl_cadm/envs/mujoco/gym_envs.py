@@ -70,7 +70,21 @@ def unwrap_mujoco_env(env):
 
 
 class _CaDMMujocoMixin:
-    """Shared bookkeeping: nominal physics, float32 observation space, warning tracking."""
+    """Shared bookkeeping (nominal physics, float32 observation space, warning tracking) and the step.
+
+    The task-specific math of a step lives in two batched class methods that :class:`MujocoBatchStepper`
+    (the fused backend, all envs at once) and :meth:`step` (this env, a batch of one) share, so the two
+    paths cannot drift apart:
+
+    * :meth:`batch_ctrl` -- the simulator's ``ctrl`` ``[n, nu]`` from the agent's actions ``[n, nu]`` (float64);
+    * :meth:`batch_outputs` -- observations ``[n, obs_dim]`` (float32) and rewards ``[n]`` (float64) from the
+      actions, the controls, the forward velocities and the post-step ``qpos`` / ``qvel``.
+
+    ``forward_position(data)`` (``None``: no forward velocity in the observation) reads the x-position whose
+    change over the step, divided by ``dt``, is the forward velocity.
+    """
+
+    obs_dim: int
 
     def _cadm_setup(self, obs_dim: int) -> None:
         self.nominal_body_mass = self.model.body_mass.copy()
@@ -91,6 +105,54 @@ class _CaDMMujocoMixin:
         self.last_step_warned = False
         return super().reset(seed=seed, options=options)
 
+    # ------------------------------------------------------------------ batched step math
+    def forward_position_view(self) -> np.ndarray | None:
+        """A one-element view of ``data`` holding the forward x-position (``None``: not used)."""
+        return None
+
+    @classmethod
+    def batch_ctrl(cls, action: np.ndarray, envs) -> np.ndarray:
+        """The simulators' controls for ``action`` ``[n, nu]`` (float64) of ``envs`` (default: the action)."""
+        return action
+
+    @classmethod
+    def batch_outputs(cls, action, ctrl, velocity, qpos, qvel, dt):  # pragma: no cover - abstract
+        """``(obs [n, obs_dim] float32, reward [n] float64)`` after a step (all arguments batched over ``n``)."""
+        raise NotImplementedError
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        batch = action.reshape(1, -1)
+        view = self.forward_position_view()
+        x_before = float(view[0]) if view is not None else 0.0
+        ctrl = self.batch_ctrl(batch, (self,))
+        self._simulate(ctrl.reshape(action.shape))
+        velocity = np.array([(float(view[0]) - x_before) / self.dt if view is not None else 0.0])
+        obs, reward = self.batch_outputs(batch, ctrl, velocity, self.data.qpos[None], self.data.qvel[None],
+                                         self.dt)
+        if view is not None:
+            self._x_velocity = float(velocity[0])
+        info = self._step_info(batch[0], ctrl[0], velocity[0])
+        return obs[0], float(reward[0]), False, False, info
+
+    def _step_info(self, action, ctrl, velocity) -> dict:
+        return {}
+
+
+def _sum_of_squares(x: np.ndarray) -> np.ndarray:
+    return np.square(x).sum(-1)
+
+
+def _obs(*columns, n: int, obs_dim: int) -> np.ndarray:
+    """Concatenate ``columns`` (each ``[n]`` or ``[n, k]``, float64) into a float32 ``[n, obs_dim]`` array."""
+    out = np.empty((n, obs_dim), dtype=np.float32)
+    i = 0
+    for col in columns:
+        width = 1 if col.ndim == 1 else col.shape[1]
+        out[:, i : i + width] = col.reshape(n, width)
+        i += width
+    return out
+
 
 class _ForwardVelocityMixin(_CaDMMujocoMixin):
     """Observation ``[x-velocity over the last step, qpos[skipped_qpos:], qvel]``, the velocity 0 at reset."""
@@ -104,9 +166,6 @@ class _ForwardVelocityMixin(_CaDMMujocoMixin):
         utils.EzPickle.__init__(self, **kwargs)
         self._cadm_setup(self.obs_dim)
 
-    def _x_position(self) -> float:
-        raise NotImplementedError
-
     def _get_obs(self):
         qpos = self.data.qpos[self.skipped_qpos :]
         return np.concatenate(([self._x_velocity], qpos, self.data.qvel)).astype(np.float32)
@@ -115,12 +174,12 @@ class _ForwardVelocityMixin(_CaDMMujocoMixin):
         self._x_velocity = 0.0
         return super().reset_model()
 
-    def _advance(self, ctrl: np.ndarray) -> float:
-        """Simulate one env step with ``ctrl``; return (and store for the observation) the x-velocity."""
-        x_before = self._x_position()
-        self._simulate(ctrl)
-        self._x_velocity = (self._x_position() - x_before) / self.dt
-        return self._x_velocity
+    @classmethod
+    def batch_observation(cls, velocity, qpos, qvel) -> np.ndarray:
+        return _obs(velocity, qpos[:, cls.skipped_qpos :], qvel, n=len(velocity), obs_dim=cls.obs_dim)
+
+    def _step_info(self, action, ctrl, velocity) -> dict:
+        return {"x_velocity": float(velocity), "reward_ctrl": -self.ctrl_cost_weight * float(_sum_of_squares(action))}
 
 
 class CaDMHalfCheetahEnv(_ForwardVelocityMixin, HalfCheetahEnv):
@@ -136,20 +195,25 @@ class CaDMHalfCheetahEnv(_ForwardVelocityMixin, HalfCheetahEnv):
 
     obs_dim = 18
     skipped_qpos = 1
+    ctrl_cost_weight = HALFCHEETAH_CTRL_COST
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.actuator_mask = np.ones(self.model.nu)
 
-    def _x_position(self) -> float:
-        return float(self.data.qpos[0])
+    def forward_position_view(self) -> np.ndarray:
+        return self.data.qpos[0:1]
 
-    def step(self, action):
-        action = np.asarray(action, dtype=np.float64)
-        x_velocity = self._advance(action * self.actuator_mask)
-        ctrl_cost = HALFCHEETAH_CTRL_COST * float(np.sum(np.square(action)))
-        info = {"x_velocity": x_velocity, "reward_ctrl": -ctrl_cost}
-        return self._get_obs(), x_velocity - ctrl_cost, False, False, info
+    @classmethod
+    def batch_ctrl(cls, action, envs):
+        if len(envs) == 1:
+            return action * envs[0].actuator_mask
+        return action * np.array([env.actuator_mask for env in envs])
+
+    @classmethod
+    def batch_outputs(cls, action, ctrl, velocity, qpos, qvel, dt):
+        reward = velocity - HALFCHEETAH_CTRL_COST * _sum_of_squares(action)
+        return cls.batch_observation(velocity, qpos, qvel), reward
 
 
 class CaDMAntEnv(_ForwardVelocityMixin, AntEnv):
@@ -161,16 +225,15 @@ class CaDMAntEnv(_ForwardVelocityMixin, AntEnv):
 
     obs_dim = 28
     skipped_qpos = 2
+    ctrl_cost_weight = ANT_CTRL_COST
 
-    def _x_position(self) -> float:
-        return float(self.get_body_com("torso")[0])
+    def forward_position_view(self) -> np.ndarray:
+        return self.data.xpos[self.model.body("torso").id, 0:1]
 
-    def step(self, action):
-        action = np.asarray(action, dtype=np.float64)
-        x_velocity = self._advance(action)
-        ctrl_cost = ANT_CTRL_COST * float(np.sum(np.square(action)))
-        info = {"x_velocity": x_velocity, "reward_ctrl": -ctrl_cost}
-        return self._get_obs(), x_velocity - ctrl_cost + ANT_ALIVE_BONUS, False, False, info
+    @classmethod
+    def batch_outputs(cls, action, ctrl, velocity, qpos, qvel, dt):
+        reward = velocity - ANT_CTRL_COST * _sum_of_squares(action) + ANT_ALIVE_BONUS
+        return cls.batch_observation(velocity, qpos, qvel), reward
 
 
 class CaDMSlimHumanoidEnv(_CaDMMujocoMixin, HumanoidEnv):
@@ -194,13 +257,19 @@ class CaDMSlimHumanoidEnv(_CaDMMujocoMixin, HumanoidEnv):
     def _get_obs(self):
         return np.concatenate((self.data.qpos[2:], self.data.qvel)).astype(np.float32)
 
-    def step(self, action):
-        ctrl = HUMANOID_ACTION_SCALE * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        self._simulate(ctrl)
+    @classmethod
+    def batch_ctrl(cls, action, envs):
+        return HUMANOID_ACTION_SCALE * np.clip(action, -1.0, 1.0)
+
+    @classmethod
+    def batch_outputs(cls, action, ctrl, velocity, qpos, qvel, dt):
+        z = qpos[:, 2]
+        alive = HUMANOID_ALIVE_BONUS * ((HUMANOID_HEALTHY_Z[0] <= z) & (z <= HUMANOID_HEALTHY_Z[1]))
+        reward = HUMANOID_VELOCITY_WEIGHT / dt * qvel[:, 0] - HUMANOID_CTRL_COST * _sum_of_squares(ctrl) + alive
+        return _obs(qpos[:, 2:], qvel, n=len(qpos), obs_dim=cls.obs_dim), reward
+
+    def _step_info(self, action, ctrl, velocity) -> dict:
+        ctrl_cost = HUMANOID_CTRL_COST * float(_sum_of_squares(ctrl))
         z = self.data.qpos[2]
-        velocity = HUMANOID_VELOCITY_WEIGHT / self.dt * self.data.qvel[0]
-        ctrl_cost = HUMANOID_CTRL_COST * float(np.sum(np.square(ctrl)))
         alive = HUMANOID_ALIVE_BONUS * float(HUMANOID_HEALTHY_Z[0] <= z <= HUMANOID_HEALTHY_Z[1])
-        reward = velocity - ctrl_cost + alive
-        info = {"x_velocity": float(self.data.qvel[0]), "reward_ctrl": -ctrl_cost, "reward_alive": alive}
-        return self._get_obs(), reward, False, False, info
+        return {"x_velocity": float(self.data.qvel[0]), "reward_ctrl": -ctrl_cost, "reward_alive": alive}

@@ -1,0 +1,85 @@
+"""Steppers: one env step of all the simulators of a :class:`~torchrl_cadm.envs.FusedTaskEnv`, into numpy arrays.
+
+Every stepper has ``step(commands) -> (obs [n, obs_dim] float32, reward [n], terminated [n], truncated [n],
+unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for each simulator). ``commands`` are the
+agent's actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
+stepper of the simulators' family when there is one, else :class:`LoopStepper`, which calls each simulator's
+gymnasium ``step``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchrl_cadm.envs.base import Task
+
+
+class LoopStepper:
+    """Step each simulator with its gymnasium ``step`` in a Python loop; ``task.unstable(handle)`` per simulator.
+
+    Args:
+        task: the task.
+        handles: the simulators' TorchRL wrappers (what ``task.unstable`` takes).
+        sims: the gymnasium envs inside ``handles``.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> task = get_task("pendulum")
+        >>> handles = [task.make_base_env() for _ in range(2)]
+        >>> sims = [task.gym_env(h) for h in handles]
+        >>> for sim in sims:
+        ...     _ = sim.reset(seed=0)
+        >>> LoopStepper(task, handles, sims).step(np.zeros((2, 1)))[0].shape
+        (2, 3)
+    """
+
+    def __init__(self, task: Task, handles, sims):
+        self.task = task
+        self.handles = list(handles)
+        self.sims = list(sims)
+        self._check_unstable = type(task).unstable is not Task.unstable
+
+    def step(self, commands: np.ndarray) -> tuple[np.ndarray, ...]:
+        n, task = len(self.sims), self.task
+        obs = np.empty((n, task.obs_dim), dtype=np.float32)
+        reward = np.empty(n, dtype=np.float32)
+        terminated = np.empty(n, dtype=bool)
+        truncated = np.empty(n, dtype=bool)
+        unstable = np.zeros(n, dtype=bool)
+        for i, sim in enumerate(self.sims):
+            obs[i], reward[i], terminated[i], truncated[i], _ = sim.step(
+                int(commands[i]) if task.discrete else commands[i])
+            if self._check_unstable:
+                unstable[i] = task.unstable(self.handles[i])
+        return obs, reward, terminated, truncated, unstable
+
+
+class _UnstableOverride:
+    """A batched stepper whose task overrides ``unstable``: the task's own check replaces the stepper's."""
+
+    def __init__(self, stepper, task: Task, handles):
+        self.stepper, self.task, self.handles = stepper, task, list(handles)
+
+    def step(self, commands: np.ndarray) -> tuple[np.ndarray, ...]:
+        *out, _ = self.stepper.step(commands)
+        unstable = np.array([self.task.unstable(handle) for handle in self.handles], dtype=bool)
+        return (*out, unstable)
+
+
+def make_stepper(task: Task, handles, sims):
+    """The fastest stepper that gives ``sims``' own results: a family's batched stepper, else :class:`LoopStepper`.
+
+    Args:
+        task: the task.
+        handles: the simulators' TorchRL wrappers.
+        sims: the gymnasium envs inside ``handles`` (as ``task.gym_env(handle)``).
+    """
+    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+    from torchrl_cadm.envs.mujoco_tasks import MujocoTask
+
+    if isinstance(task, MujocoTask) and MujocoBatchStepper.supports(sims):
+        stepper = MujocoBatchStepper(sims)
+        if type(task).unstable is not MujocoTask.unstable:
+            stepper = _UnstableOverride(stepper, task, handles)
+        return stepper
+    return LoopStepper(task, handles, sims)

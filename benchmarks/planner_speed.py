@@ -8,7 +8,8 @@ Configs (paper settings):
   one context per member.
 
 For each config it reports ms per plan and model rows per second, the ratio to the compute floor (the
-bare ``predict`` calls on the same rows and shapes, no planner around them) and, where it applies, the
+bare forward passes of the network's layers over the same rows: one ``baddbmm`` and activation per layer,
+no normalization, pre/post-processing, reward or planner around them) and, where it applies, the
 speedup over TorchRL's stock ``CEMPlanner`` stepping a :class:`DynamicsModelEnv` over the same model
 (at ``B=1``, its stock use; particles ride in a feature dim of the observation). Timings interleave the
 variants and take medians. One JSON line per config on stdout; ``--out`` writes them with run metadata.
@@ -80,20 +81,22 @@ def start_td(b, obs_dim, ctx_shape, device, particles=None, gen=None):
     return TensorDict({"observation": obs, "context": ctx}, batch_size=[b], device=device)
 
 
-def floor_fn(model, b, n, p, horizon, iters, obs_dim, act_dim, ctx, device, gen):
-    """The bare model calls of one plan: ``horizon * iters`` predicts on ``[E, B, N, P/E]`` rows."""
+def floor_fn(model, b, n, p, horizon, iters, device, gen):
+    """The bare forward passes of one plan: ``horizon * iters`` passes of the model's layer weights over the
+    plan's ``E x (B N P / E)`` rows (full-width input, one ``baddbmm`` + in-place activation per layer), with
+    no normalization, pre/post-processing, reward or planner around them."""
     e = model.ensemble_size
-    rows = (e, b, n, particle_layout(p, e))
-    obs = torch.randn(*rows, obs_dim, generator=gen).to(device)
-    act = torch.rand(b, n, horizon, act_dim, generator=gen).to(device) * 2 - 1
-    ctx_e = member_context(ctx, e, b)
+    rows = b * n * particle_layout(p, e)
+    layers = [(layer.weight.detach(), layer.bias.detach()) for layer in model.net.layers]
+    x = torch.randn(e, rows, layers[0][0].shape[1], generator=gen).to(device)
+    act = model.net._activation_
 
     @torch.no_grad()
     def run():
-        for _ in range(iters):
-            for t in range(horizon):
-                a_t = act[None, :, :, t, None, :].expand(*rows, act_dim)
-                model.predict(obs, a_t, ctx_e)
+        for _ in range(iters * horizon):
+            h = torch.baddbmm(layers[0][1], x, layers[0][0])
+            for weight, bias in layers[1:]:
+                h = torch.baddbmm(bias, act(h), weight)
 
     return run
 
@@ -112,7 +115,7 @@ def bench_config(name, spec, args, device):
     planner = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k, num_particles=p,
                          warm_start=False, seed=0)
     td = start_td(b, task.obs_dim, ctx_shape, device, gen=gen)
-    floor = floor_fn(model, b, n, p, h, iters, task.obs_dim, task.action_dim, td["context"], device, gen)
+    floor = floor_fn(model, b, n, p, h, iters, device, gen)
     fns = {"ours": lambda: planner(td.clone()), "floor": floor}
     if not args.no_stock:
         # stock CEM at B=1 (its usual use), with ours and the floor at B=1 for the same work
@@ -124,7 +127,7 @@ def bench_config(name, spec, args, device):
         std1["context"] = td1["context"]
         fns["ours_b1"] = lambda: planner(td1.clone())
         fns["stock_b1"] = lambda: torch_no_grad(stock, std1.clone())
-        fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, task.obs_dim, task.action_dim, td1["context"], device, gen)
+        fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, device, gen)
     t = median_times(fns, args.repeats, device)
     rows = b * n * p * h * iters
     out = {

@@ -23,6 +23,7 @@ from torchrl_cadm.modules._keys import KeyedModule
 from torchrl_cadm.modules.defaults import DYNAMICS_HEAD_DECAY, DYNAMICS_HIDDEN_DECAYS, layer_decays
 from torchrl_cadm.modules.ensemble import EnsembleMLP
 from torchrl_cadm.modules.normalizer import Normalizer
+from torchrl_cadm.modules.planning_step import PlanningStep
 
 
 class _EnsembleDynamics(KeyedModule):
@@ -136,6 +137,17 @@ class _EnsembleDynamics(KeyedModule):
         if self.probabilistic and sample:
             mean = mean + torch.randn_like(mean) * torch.exp(0.5 * logvar)
         return self.task.obs_postproc(state, self.target_normalizer.denormalize(mean))
+
+    def planning_step(self, context: torch.Tensor | None = None, sample: bool = True) -> PlanningStep:
+        """``predict`` for a context held fixed over many calls (one MPC plan), with the normalizers, the
+        context term and the constant shifts folded into the first and last layers once (see
+        :class:`~torchrl_cadm.modules.planning_step.PlanningStep`). Rebuild it after the model changes.
+
+        Args:
+            context: member-leading ``[E|1, B, 1, ..., 1, ctx]`` (one per env, and per member), or ``None``.
+            sample: sample probabilistic members (``False``: their mean).
+        """
+        return PlanningStep(self, context, sample=sample)
 
     def normalized_target(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         """The normalized training target of the transition ``(obs -> next_obs)`` (arguments in time order)."""

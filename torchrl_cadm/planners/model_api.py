@@ -6,7 +6,10 @@ The planners only rely on the plain-tensor contract of ``docs/design.md``:
   tensors ``[E, *b, features]`` (the context broadcastable to ``[E, *b, ctx]``);
 - ``model.ensemble_size`` (default 1) and ``model.context_dim`` (default 0);
 - optionally ``model.init_rollout_state(context, batch_shape)`` and
-  ``model.rollout_step(obs, action, context, state)`` for recurrent or adapted models.
+  ``model.rollout_step(obs, action, context, state)`` for recurrent or adapted models;
+- optionally ``model.planning_step(context, sample) -> step`` with ``step(obs, action) -> next_obs``:
+  ``predict`` for a context held fixed over one plan, with the per-plan constants precomputed
+  (stateless models only; the planners build one per plan).
 
 The helpers below call the model's own hooks when it has them and fall back to the stateless
 defaults otherwise, so a planner never needs to know which kind of model it drives.
@@ -18,7 +21,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["ensemble_size", "context_dim", "init_rollout_state", "rollout_step"]
+__all__ = ["ensemble_size", "context_dim", "init_rollout_state", "planning_step", "rollout_step"]
 
 
 def ensemble_size(model) -> int:
@@ -56,6 +59,19 @@ def init_rollout_state(model, context: torch.Tensor | None, batch_shape: torch.S
     if hook is None:
         return None
     return hook(context, tuple(batch_shape))
+
+
+def planning_step(model, context: torch.Tensor | None, *, sample: bool = True):
+    """The model's per-plan step function ``step(obs, action) -> next_obs``, or ``None`` if it has none.
+
+    Example:
+        >>> planning_step(object(), None) is None
+        True
+    """
+    hook = getattr(model, "planning_step", None)
+    if hook is None:
+        return None
+    return hook(context, sample=sample)
 
 
 def rollout_step(model, obs, action, context, state, *, sample: bool = True):

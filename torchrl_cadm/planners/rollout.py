@@ -141,9 +141,15 @@ def imagined_returns(
     model_state = model_api.init_rollout_state(model, context, rows)
     if propagation == "ts_1" and model_state is not None:
         raise ValueError("propagation 'ts_1' needs a stateless model; use 'ts_inf' for stateful models")
+    steps = actions.movedim(2, 0)[:, None, :, :, None, :]  # [H, 1, B, N, 1, A] view
+    if model_state is None and (propagation == "ts_inf" or e == 1):
+        fast_step = model_api.planning_step(model, context, sample=sample)
+        if fast_step is not None:
+            total = _returns_of_trajectory(fast_step, task, state_obs, steps)
+            returns = total.mean(dim=(0, 3))
+            return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -float("inf")))
     total = torch.zeros(rows, dtype=obs.dtype, device=obs.device)
     ended = torch.zeros(rows, dtype=torch.bool, device=obs.device) if may_terminate(task) else None
-    steps = actions.movedim(2, 0)[:, None, :, :, None, :]  # [H, 1, B, N, 1, A] view
     for t in range(h):
         if propagation == "ts_1" and e > 1:
             perm = torch.rand(b, n, num_particles, device=obs.device, generator=generator).argsort(-1)
@@ -161,3 +167,21 @@ def imagined_returns(
         state_obs = next_obs
     returns = total.mean(dim=(0, 3))
     return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -float("inf")))
+
+
+def _returns_of_trajectory(step, task, start: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """Per-row returns ``[E, B, N, J]`` of a stateless rollout: the states of all steps are imagined first and
+    the rewards (and the first-``done`` mask) computed for the whole horizon at once, rather than in ``H`` small
+    calls per step (a row keeps its member, so the states of a row form one trajectory)."""
+    states = [start]
+    for t in range(steps.shape[0]):
+        states.append(step(states[-1], steps[t]))
+    seq = torch.stack(states)  # [H + 1, E, B, N, J, obs_dim]
+    obs, next_obs = seq[:-1], seq[1:]
+    act = steps.expand(*obs.shape[:-1], steps.shape[-1])
+    reward = task.reward(obs, act, next_obs)
+    if may_terminate(task):
+        done = task.done(next_obs)
+        ended_before = (done.cumsum(0) - done.long()) > 0  # a done at an earlier step
+        reward = reward.masked_fill(ended_before, 0.0)
+    return reward.sum(0)

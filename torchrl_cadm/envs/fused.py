@@ -15,13 +15,14 @@ import warnings
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.base import NO_DEFAULT
 from torchrl.envs import EnvBase
 
 from torchrl_cadm.envs.base import Task, get_task
 from torchrl_cadm.envs.randomize import regime_corners, sample_parameters
 from torchrl_cadm.envs.steppers import make_stepper
 
-_HISTORY_ENTRIES = ("observation_delta", "action", "mask")
+_HISTORY_SLOTS = (("observation_delta", "delta"), ("action", "hist_action"), ("mask", "mask"))
 
 
 def _np(tensor: torch.Tensor) -> np.ndarray:
@@ -98,7 +99,8 @@ class FusedTaskEnv(EnvBase):
         self._sims = [task.gym_env(handle) for handle in self._handles]
         self._stepper = make_stepper(task, self._handles, self._sims)
         self._last_obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)  # the guard's last finite obs
-        self._last_source = [None]  # a mutable slot: Module attribute assignment is slow on the hot path
+        # emitted tensors and the step's arrays (a plain dict: Module attribute assignment is slow on the hot path)
+        self._cache: dict = {}
         self._physics = {
             name: torch.zeros(num_envs, *task.parameter_shape(name)) for name in task.parameter_names
         }
@@ -145,62 +147,96 @@ class FusedTaskEnv(EnvBase):
         return self._out(torch.from_numpy(array))
 
     def _physics_td(self) -> dict:
-        # fresh tensors each time: TorchRL may write partial-reset data into returned tensors in place
-        return {name: self._out(value.clone()) for name, value in self._physics.items()}
+        """The episode's physics tensors, emitted (as RandomizePhysics does) as the same tensors every step.
+
+        They are copies of the env's own values, and a copy is re-made if anything wrote into the emitted
+        ones in place (their ``_version`` moved), so what is emitted is always the true physics."""
+        emitted = self._cache.get("physics")
+        if emitted is None or any(t._version != v for t, v in emitted[1]):
+            tensors = {name: self._out(value.clone()) for name, value in self._physics.items()}
+            emitted = (tensors, [(t, t._version) for t in tensors.values()])
+            self._cache["physics"] = emitted
+        return dict(emitted[0])
+
+    def _input_array(self, tensordict: TensorDictBase, key: str, slot: str) -> np.ndarray:
+        """``tensordict[key]`` as numpy: the array kept from the last emission when the tensor is the one emitted
+        (it shares its memory, so in-place edits show), else a conversion."""
+        tensor = tensordict._get_str(key, NO_DEFAULT)
+        kept = self._cache.get(slot)
+        if kept is not None and kept[0] is tensor:
+            return kept[1]
+        return _np(tensor)
+
+    def _emit(self, slot: str, array: np.ndarray) -> torch.Tensor:
+        tensor = self._tensor(array)
+        if self._on_cpu:
+            self._cache[slot] = (tensor, array)
+        return tensor
 
     def _history_td(self, delta, action, mask) -> dict:
-        return {"observation_delta": self._out(delta), "action": self._out(action), "mask": self._out(mask)}
+        return {"observation_delta": self._emit("delta", delta), "action": self._emit("hist_action", action),
+                "mask": self._emit("mask", mask)}
+
+    def _empty_history(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k, task = self.history_length, self.task
+        return (np.zeros((n, k, task.obs_dim), dtype=np.float32), np.zeros((n, k, task.action_dim), dtype=np.float32),
+                np.zeros((n, k), dtype=bool))
 
     # ------------------------------------------------------------------ reset
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        n, task = self.num_envs, self.task
-        reset = None if tensordict is None else tensordict.get("_reset", None)
-        if reset is None:
-            reset = torch.ones(n, dtype=torch.bool)
-        else:
-            reset = reset.reshape(n, -1).any(-1).cpu()
-        obs = self._last_obs.copy()
-        drawn = {}
-        for i in reset.nonzero().flatten().tolist():
+    def _reset_rows(self, rows: list[int]) -> np.ndarray:
+        """Draw and apply new physics for the simulators ``rows``, reset them; return their (finite) observations."""
+        task = self.task
+        obs = np.empty((len(rows), task.obs_dim), dtype=np.float32)
+        drawn = []
+        for j, i in enumerate(rows):
             handle = self._handles[i]
             params = sample_parameters(task, self.corners, task.np_random(handle))
             task.set_physics(handle, params)
-            drawn[i] = params
-            obs[i] = self._sims[i].reset()[0]
-        if drawn:
-            index = torch.tensor(list(drawn))
-            for name in task.parameter_names:
-                values = torch.as_tensor(np.stack([drawn[i][name] for i in drawn]), dtype=torch.float32)
-                self._physics[name] = self._physics[name].index_put((index,), values)
+            drawn.append(params)
+            obs[j] = self._sims[i].reset()[0]
+        self._stepper.after_reset(rows)
+        index = torch.tensor(rows)
+        for name in task.parameter_names:
+            values = torch.as_tensor(np.stack([params[name] for params in drawn]), dtype=torch.float32)
+            self._physics[name] = self._physics[name].index_put((index,), values)
+        self._cache["physics"] = None
         obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
-        self._last_obs[:] = obs
-        done = torch.zeros(n, 1, dtype=torch.bool)
+        self._last_obs[rows] = obs
+        return obs
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = self.num_envs
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            reset = np.ones(n, dtype=bool)
+        else:
+            reset = _np(reset.reshape(n, -1).any(-1))
+        rows = reset.nonzero()[0].tolist()
+        obs = self._last_obs.copy()
+        if rows:
+            obs[rows] = self._reset_rows(rows)
         step_count = None if tensordict is None else tensordict.get("step_count", None)
-        if step_count is None:
-            step_count = torch.zeros(n, 1, dtype=torch.int64)
-        step_count = torch.where(reset.unsqueeze(-1), 0, step_count.cpu().reshape(n, 1))
+        step_count = np.zeros((n, 1), dtype=np.int64) if step_count is None else _np(step_count).reshape(n, 1).copy()
+        step_count[rows] = 0
         truncated = step_count >= self.max_steps
         source = {
-            "observation": self._out(torch.from_numpy(obs.copy())),
+            "observation": self._emit("observation", obs),
             "physics": self._physics_td(),
-            "step_count": self._out(step_count),
-            "is_init": self._out(reset.unsqueeze(-1).clone()),
-            "done": self._out(truncated.clone()),
-            "terminated": self._out(done),
-            "truncated": self._out(truncated),
+            "step_count": self._tensor(step_count),
+            "is_init": self._tensor(reset[:, None].copy()),
+            "done": self._tensor(truncated.copy()),
+            "terminated": self._tensor(np.zeros((n, 1), dtype=bool)),
+            "truncated": self._tensor(truncated),
         }
         if self.history_length:
-            k = self.history_length
-            source["history"] = self._history_td(
-                torch.zeros(n, k, task.obs_dim), torch.zeros(n, k, task.action_dim),
-                torch.zeros(n, k, dtype=torch.bool))
+            source["history"] = self._history_td(*self._empty_history(n))
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n, task = self.num_envs, self.task
         action = tensordict.get("action")
-        commands = action.detach().cpu().numpy()
+        commands = _np(action)
         if task.discrete:
             commands = commands.argmax(-1)
         obs, reward, terminated, truncated, unstable = self._stepper.step(commands)
@@ -208,24 +244,24 @@ class FusedTaskEnv(EnvBase):
         if unstable.any() or not np.isfinite(obs.sum() + reward.sum()):
             bad = unstable | ~np.isfinite(obs).all(-1) | ~np.isfinite(reward)
             self._guard(bad, obs, reward, truncated)
+        history = self._next_history(tensordict, action, obs) if self.history_length else None
         self._last_obs[:] = obs  # in place: a Module attribute assignment costs more than the copy
         # the rest in numpy (cheaper per call than torch on these small arrays), wrapped without copies
         step_count = _np(tensordict.get("step_count")).reshape(n, 1) + 1
         terminated = terminated[:, None]
         truncated = truncated[:, None] | (step_count >= self.max_steps)
-        source = {
-            "observation": self._tensor(obs),
-            "reward": self._tensor(reward[:, None]),
-            "terminated": self._tensor(terminated),
-            "truncated": self._tensor(truncated),
-            "done": self._tensor(terminated | truncated),
-            "physics": self._physics_td(),
-            "step_count": self._tensor(step_count),
-            "is_init": self._tensor(np.zeros((n, 1), dtype=bool)),
-        }
-        if self.history_length:
-            source["history"] = self._next_history(tensordict, action, obs)
-        self._last_source[0] = source  # the plain dicts, for the fast step_mdp of step_and_maybe_reset
+        done = terminated | truncated
+        arrays = {"observation": obs, "terminated": terminated, "truncated": truncated, "done": done,
+                  "step_count": step_count}
+        source = {key: (self._emit(key, value) if key == "observation" else self._tensor(value))
+                  for key, value in arrays.items()}
+        source["reward"] = self._tensor(reward[:, None])
+        source["physics"] = self._physics_td()
+        source["is_init"] = self._tensor(np.zeros((n, 1), dtype=bool))
+        if history is not None:
+            source["history"] = self._history_td(*history)
+        # for the fast step_mdp / auto-reset of step_and_maybe_reset
+        self._cache["last"] = (source, arrays, history)
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
     def _guard(self, bad: np.ndarray, obs: np.ndarray, reward: np.ndarray, truncated: np.ndarray) -> None:
@@ -242,60 +278,93 @@ class FusedTaskEnv(EnvBase):
         reward[bad] = 0.0
         truncated |= bad
 
-    def _next_history(self, tensordict: TensorDictBase, action: torch.Tensor, next_obs: np.ndarray) -> dict:
+    def _next_history(self, tensordict: TensorDictBase, action: torch.Tensor, next_obs: np.ndarray):
         """Shift the input history by one transition and append ``(s' - s, a)`` (as ``TransitionHistory``)."""
-        n, k, task = self.num_envs, self.history_length, self.task
-        obs = _np(tensordict.get("observation"))
-        history = tensordict.get("history", None)
+        n, task = self.num_envs, self.task
+        obs = self._input_array(tensordict, "observation", "observation")
+        history = tensordict._get_str("history", None)
         if history is None:
-            delta = np.zeros((n, k, task.obs_dim), dtype=np.float32)
-            hist_action = np.zeros((n, k, task.action_dim), dtype=np.float32)
-            mask = np.zeros((n, k), dtype=bool)
+            delta, hist_action, mask = self._empty_history(n)
         else:
-            delta, hist_action, mask = (_np(history.get(key)) for key in _HISTORY_ENTRIES)
+            delta, hist_action, mask = (self._input_array(history, key, slot) for key, slot in _HISTORY_SLOTS)
         new_action = _np(action).astype(np.float32).reshape(n, 1, task.action_dim)
-        return self._history_td(
-            self._tensor(np.concatenate([delta[:, 1:], (next_obs - obs)[:, None]], axis=1)),
-            self._tensor(np.concatenate([hist_action[:, 1:], new_action], axis=1)),
-            self._tensor(np.concatenate([mask[:, 1:], np.ones((n, 1), dtype=bool)], axis=1)),
-        )
+        return (np.concatenate([delta[:, 1:], (next_obs - obs)[:, None]], axis=1),
+                np.concatenate([hist_action[:, 1:], new_action], axis=1),
+                np.concatenate([mask[:, 1:], np.ones((n, 1), dtype=bool)], axis=1))
 
     # ------------------------------------------------------------------ fast paths
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``EnvBase.step`` without the generic post-processing ``_step`` output does not need (complete done
         keys, right shapes); partial steps (``"_step"``) and preset ``"next"`` entries take the generic path."""
-        if "_step" in tensordict.keys() or "next" in tensordict.keys():
+        keys = tensordict.keys()
+        if "_step" in keys or "next" in keys:
             tensordict = super().step(tensordict)
-            self._last_source[0] = None  # the generic path may have changed what _step returned
+            self._cache["last"] = None  # the generic path may have changed what _step returned
             return tensordict
         self._assert_tensordict_shape(tensordict)
         tensordict._set_str("next", self._step(tensordict), validated=True, inplace=False)
         return tensordict
 
     def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """``step``, then TorchRL's ``step_mdp`` and ``maybe_reset`` written out for this env's own keys: the same
+        root tensordict (the next entries but the reward, the other input entries kept; at a partial auto-reset
+        the reset envs' entries replaced, and those of keys the reset does not write zeroed, as TorchRL does)."""
         if self._post_step_mdp_hooks is not None or self.__dict__.get("_torchrl_native_autoreset", False):
             return super()._step_and_maybe_reset(tensordict)
         if tensordict.device != self.device:
             tensordict = tensordict.to(self.device)
         tensordict = self.step(tensordict)
-        next_td = tensordict.get("next")
-        # step_mdp: the next entries (reward aside) become the root, with new nested containers; the other root
-        # entries (action, policy outputs, collector keys) are kept, as TorchRL's env._step_mdp does
-        last = self._last_source[0]
-        self._last_source[0] = None
-        if last is not None:
-            source = {key: dict(value) if isinstance(value, dict) else value
-                      for key, value in last.items() if key != "reward"}
-        else:  # the generic step path ran
-            source = {key: value.copy() if isinstance(value, TensorDictBase) else value
-                      for key, value in next_td.items() if key != "reward"}
-        for key, value in tensordict.items():
-            if key not in source and key not in ("next", "_reset"):
-                source[key] = value.copy() if isinstance(value, TensorDictBase) else value
+        last = self._cache.get("last")
+        self._cache["last"] = None
+        if last is None:  # the generic step path ran
+            root = self._step_mdp(tensordict)
+            return tensordict, self.maybe_reset(root)
+        source, arrays, history = last
+        done = arrays["done"].reshape(-1)
+        extras = {key: value for key, value in tensordict.items()
+                  if key not in source and key not in ("next", "_reset") or key == "reward"}
+        if not done.any():
+            root = {key: dict(value) if isinstance(value, dict) else value
+                    for key, value in source.items() if key != "reward"}
+            root.update((key, value.copy() if isinstance(value, TensorDictBase) else value)
+                        for key, value in extras.items())
+            return tensordict, TensorDict._new_unsafe(root, batch_size=self.batch_size, device=self.device)
+        return tensordict, self._auto_reset(done, arrays, history, extras)
+
+    def _auto_reset(self, done: np.ndarray, arrays: dict, history, extras: dict) -> TensorDictBase:
+        """The root after a step in which the envs ``done`` ended: they are reset, the others carry on."""
+        n = self.num_envs
+        rows = done.nonzero()[0].tolist()
+        obs = arrays["observation"].copy()
+        obs[rows] = self._reset_rows(rows)
+        step_count = arrays["step_count"].copy()
+        step_count[rows] = 0
+        flags = {}
+        for key in ("terminated", "truncated", "done"):
+            flags[key] = arrays[key].copy()
+            flags[key][rows] = False
+        at_reset = np.array(0 >= self.max_steps)  # what _reset writes for truncated / done
+        flags["truncated"][rows] = flags["done"][rows] = at_reset
+        source = {
+            "observation": self._emit("observation", obs),
+            "physics": self._physics_td(),
+            "step_count": self._tensor(step_count),
+            "is_init": self._tensor(done[:, None].copy()),
+            **{key: self._tensor(value) for key, value in flags.items()},
+        }
+        if history is not None:
+            history = tuple(array.copy() for array in history)
+            for array in history:
+                array[rows] = 0
+            source["history"] = self._history_td(*history)
         root = TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
-        if next_td.get("done").any():
-            root = self.maybe_reset(root)
-        return tensordict, root
+        if extras:
+            extras = TensorDict._new_unsafe(extras, batch_size=self.batch_size, device=self.device)
+            if not done.all():  # TorchRL pads the entries the reset does not write with zeros
+                keep = self._tensor(~done)
+                extras = extras.where(keep, other=extras.empty(), pad=0)
+            root.update(extras)
+        return root
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for sim in getattr(self, "_sims", ()):

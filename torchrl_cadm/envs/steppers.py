@@ -1,8 +1,9 @@
 """Steppers: one env step of all the simulators of a :class:`~torchrl_cadm.envs.FusedTaskEnv`, into numpy arrays.
 
 Every stepper has ``step(commands) -> (obs [n, obs_dim] float32, reward [n], terminated [n], truncated [n],
-unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for each simulator). ``commands`` are the
-agent's actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
+unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for each simulator) and
+``after_reset(rows)``, called after the simulators ``rows`` were reset one by one. ``commands`` are the agent's
+actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
 stepper of the simulators' family when there is one, else :class:`LoopStepper`, which calls each simulator's
 gymnasium ``step``.
 """
@@ -53,6 +54,9 @@ class LoopStepper:
                 unstable[i] = task.unstable(self.handles[i])
         return obs, reward, terminated, truncated, unstable
 
+    def after_reset(self, rows: list[int]) -> None:
+        """Called after the simulators ``rows`` were reset (nothing to do: the loop reads each simulator)."""
+
 
 class _UnstableOverride:
     """A batched stepper whose task overrides ``unstable``: the task's own check replaces the stepper's."""
@@ -64,6 +68,9 @@ class _UnstableOverride:
         *out, _ = self.stepper.step(commands)
         unstable = np.array([self.task.unstable(handle) for handle in self.handles], dtype=bool)
         return (*out, unstable)
+
+    def after_reset(self, rows: list[int]) -> None:
+        self.stepper.after_reset(rows)
 
 
 def make_stepper(task: Task, handles, sims):

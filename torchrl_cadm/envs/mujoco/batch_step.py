@@ -57,6 +57,7 @@ class MujocoBatchStepper:
         n, model = len(envs), envs[0].model
         self._qpos = np.empty((n, model.nq))
         self._qvel = np.empty((n, model.nv))
+        self._warnings = np.empty((n, len(datas[0].warning.number)), dtype=datas[0].warning.number.dtype)
 
     @staticmethod
     def supports(envs) -> bool:
@@ -86,24 +87,24 @@ class MujocoBatchStepper:
         n = len(self.envs)
         action = np.asarray(action, dtype=np.float64).reshape(n, -1)
         ctrl = self.env_class.batch_ctrl(action, self.envs)
-        qpos, qvel = self._qpos, self._qvel
-        x_before, x_after, dt = np.zeros(n), np.zeros(n), np.empty(n)
-        warned = np.empty(n, dtype=bool)
+        qpos, qvel, warnings = self._qpos, self._qvel, self._warnings
+        x_before, x_after = np.zeros(n), np.zeros(n)
         frame_skip, forward = self.frame_skip, self._forward
         mj_step, mj_rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
-        for i, (model, data, ctrl_view, warnings, qpos_view, qvel_view, x_view) in enumerate(self._per_env):
+        for i, (model, data, ctrl_view, warning_view, qpos_view, qvel_view, x_view) in enumerate(self._per_env):
             if forward:
                 x_before[i] = x_view[0]
             ctrl_view[:] = ctrl[i]
-            warnings[:] = 0
+            warning_view[:] = 0
             mj_step(model, data, nstep=frame_skip)
             mj_rne(model, data)
-            warned[i] = warnings.any()
+            warnings[i] = warning_view
             qpos[i] = qpos_view
             qvel[i] = qvel_view
             if forward:
                 x_after[i] = x_view[0]
-            dt[i] = self._opts[i].timestep * frame_skip
+        warned = warnings.any(-1)
+        dt = np.array([opt.timestep for opt in self._opts]) * frame_skip
         velocity = (x_after - x_before) / dt
         obs, reward = self.env_class.batch_outputs(action, ctrl, velocity, qpos, qvel, dt)
         unstable = warned | ~(np.isfinite(qpos).all(-1) & np.isfinite(qvel).all(-1))
@@ -113,3 +114,6 @@ class MujocoBatchStepper:
                 env._x_velocity = v
         never = np.zeros(n, dtype=bool)
         return obs, reward, never, never.copy(), unstable
+
+    def after_reset(self, rows: list[int]) -> None:
+        """Nothing to do: every step reads the simulators' ``MjData``."""

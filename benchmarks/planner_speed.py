@@ -12,7 +12,7 @@ bare forward passes of the network's layers over the same rows: one ``baddbmm`` 
 no normalization, pre/post-processing, reward or planner around them) and, where it applies, the
 speedup over TorchRL's stock ``CEMPlanner`` stepping a :class:`DynamicsModelEnv` over the same model
 (at ``B=1``, its stock use; particles ride in a feature dim of the observation). Timings interleave the
-variants and take medians. One JSON line per config on stdout; ``--out`` writes them with run metadata.
+variants: times are medians over rounds, ratios the medians of the per-round ratios. One JSON line per config on stdout; ``--out`` writes them with run metadata.
 
 Usage::
 
@@ -63,15 +63,21 @@ def timed(fn, device):
     return time.perf_counter() - t0
 
 
-def median_times(fns: dict, repeats: int, device) -> dict:
-    """Median seconds per call of each function, calls interleaved so load changes hit all alike."""
+def round_times(fns: dict, repeats: int, device) -> dict:
+    """Seconds per call of each function in each of ``repeats`` rounds; within a round the calls follow each
+    other, so a change of machine load hits all of them alike (ratios are taken per round)."""
     for fn in fns.values():
         fn()  # warm-up
     times = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
             times[k].append(timed(fn, device))
-    return {k: statistics.median(v) for k, v in times.items()}
+    return times
+
+
+def paired_ratio(times: dict, num: str, den: str) -> float:
+    """Median over rounds of ``num / den`` timed in the same round (robust to load changing between rounds)."""
+    return round(statistics.median(a / b for a, b in zip(times[num], times[den])), 3)
 
 
 def start_td(b, obs_dim, ctx_shape, device, particles=None, gen=None):
@@ -128,25 +134,26 @@ def bench_config(name, spec, args, device):
         fns["ours_b1"] = lambda: planner(td1.clone())
         fns["stock_b1"] = lambda: torch_no_grad(stock, std1.clone())
         fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, device, gen)
-    t = median_times(fns, args.repeats, device)
+    rounds = round_times(fns, args.repeats, device)
+    t = {k: statistics.median(v) for k, v in rounds.items()}
     rows = b * n * p * h * iters
     out = {
         "config": name,
         "device": str(device),
         "envs": b, "candidates": n, "particles": p, "ensemble_size": e, "horizon": h, "iterations": iters,
-        "elites": k, "context_dim": CONTEXT_DIM, "hidden": list(args.hidden),
+        "elites": k, "context_dim": CONTEXT_DIM, "hidden": list(args.hidden), "threads": torch.get_num_threads(),
         "ms_per_plan": round(1e3 * t["ours"], 2),
         "rows_per_s": round(rows / t["ours"]),
         "floor_ms": round(1e3 * t["floor"], 2),
-        "ratio_to_floor": round(t["ours"] / t["floor"], 3),
+        "ratio_to_floor": paired_ratio(rounds, "ours", "floor"),
     }
     if "stock_b1" in t:
         out.update({
             "ms_per_plan_b1": round(1e3 * t["ours_b1"], 2),
             "stock_ms_per_plan_b1": round(1e3 * t["stock_b1"], 2),
             "floor_ms_b1": round(1e3 * t["floor_b1"], 2),
-            "ratio_to_floor_b1": round(t["ours_b1"] / t["floor_b1"], 3),
-            "speedup_vs_torchrl": round(t["stock_b1"] / t["ours_b1"], 3),
+            "ratio_to_floor_b1": paired_ratio(rounds, "ours_b1", "floor_b1"),
+            "speedup_vs_torchrl": paired_ratio(rounds, "stock_b1", "ours_b1"),
         })
     return out
 

@@ -118,6 +118,7 @@ class PlanningStep:
                 self._w_out, self._b_out = w_mean, b_mean
             self._keep = _postproc_keep(self.task, model.obs_dim, w_l) if t == model.obs_dim else None
         self._batch = None  # B, known from the context or from the first call
+        self._last_shapes, self._shape = None, None
         self._w_in_per_env = None
 
     def _first_layer_weights(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -135,14 +136,14 @@ class PlanningStep:
     @torch.no_grad()
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         e = self.ensemble_size
-        if obs.dim() == action.dim():  # torch.broadcast_shapes costs more than a small step's matmul
-            shape = (e, *(max(i, j) for i, j in zip(obs.shape[1:-1], action.shape[1:-1])))
-        else:
-            shape = (e, *torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1])[1:])
-        b = shape[1]
+        key = (obs.shape, action.shape)
+        if key != self._last_shapes:  # torch.broadcast_shapes costs more than a small step's matmul
+            self._shape = (e, *torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1])[1:])
+            self._last_shapes = key
+        shape = self._shape
         x = torch.cat([self.task.obs_preproc(obs).expand(*shape, -1), action.expand(*shape, -1)], -1)
-        w_in, b_in = self._first_layer_weights(b)
-        h = torch.baddbmm(b_in, x.reshape(e * b, -1, x.shape[-1]), w_in)
+        w_in, b_in = self._first_layer_weights(shape[1])
+        h = torch.baddbmm(b_in, x.reshape(e * shape[1], -1, x.shape[-1]), w_in)
         h = h.reshape(e, -1, h.shape[-1])
         for weight, bias in self._hidden:
             h = torch.baddbmm(bias, self.activation(h), weight)

@@ -60,6 +60,7 @@ class ShootingPlannerBase(MPCPlannerBase):
             high = torch.as_tensor(self.task.action_high, dtype=torch.float32).expand(self.action_dim)
         self.register_buffer("_mid", ((low + high) / 2).to(env.device), persistent=False)
         self.register_buffer("_half", ((high - low) / 2).to(env.device), persistent=False)
+        self._unit_bounds = bool((low == -1).all() and (high == 1).all())  # to_action is the identity
         self.batch_invariant_noise = batch_invariant_noise
         self.manual_seed(seed)
 
@@ -93,6 +94,8 @@ class ShootingPlannerBase(MPCPlannerBase):
     # ------------------------------------------------------------------ actions
     def to_action(self, u: torch.Tensor) -> torch.Tensor:
         """Map normalised actions in ``[-1, 1]`` to the task's bounds."""
+        if self._unit_bounds:
+            return u
         return torch.addcmul(self._mid, u, self._half)
 
     def returns(self, obs: torch.Tensor, actions: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:

@@ -154,7 +154,7 @@ class CEMPlanner(ShootingPlannerBase):
             self._prev_mean = self._shift(mean)
             self._prev_elites = self._shift(kept) if kept is not None else None
         first = mean[:, 0] if self.output == "mean" else best_seq[:, 0]
-        return self.to_action(first)
+        return self.to_action(first.clone())  # not a view of the kept plan
 
 
 class ICEMPlanner(CEMPlanner):

@@ -32,8 +32,9 @@ def truncated_normal(
     """
     lo = 0.5 * (1.0 + math.erf(-bound / math.sqrt(2.0)))
     u = torch.empty(shape, device=device, dtype=dtype) if out is None else out
-    u.uniform_(lo, 1.0 - lo, generator=generator)
-    return u.mul_(2.0).sub_(1.0).erfinv_().mul_(math.sqrt(2.0)).clamp_(-bound, bound)
+    # z = sqrt(2) erfinv(2u - 1) with u uniform on [lo, 1 - lo]: draw 2u - 1 directly (fewer passes)
+    u.uniform_(2.0 * lo - 1.0, 1.0 - 2.0 * lo, generator=generator)
+    return u.erfinv_().mul_(math.sqrt(2.0)).clamp_(-bound, bound)
 
 
 def colored_noise(

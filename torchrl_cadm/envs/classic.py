@@ -14,6 +14,7 @@ reward is on the current state, ``-(theta^2 + 0.1 theta_dot^2 + 0.001 a^2)``.
 from __future__ import annotations
 
 import math
+import operator
 from typing import Mapping
 
 import gymnasium
@@ -25,13 +26,29 @@ from torchrl.envs import GymWrapper
 
 from torchrl_cadm.envs.base import Task, host_device, register_task
 from torchrl_cadm.envs.presets import TASK_PRESETS
+from torchrl_cadm.envs.steppers import BatchSteppedEnv
 
 _X_LIMIT = 2.4
 _THETA_LIMIT = 12 * 2 * math.pi / 360
 
 
-class RandomCartPoleEnv(CartPoleEnv):
+def _columns(envs, names: tuple[str, ...]) -> list[np.ndarray]:
+    """The attributes ``names`` of every env, one float64 array ``[n]`` per name."""
+    get = operator.attrgetter(*names)
+    return list(np.array([get(env) for env in envs], dtype=np.float64).reshape(len(envs), len(names)).T)
+
+
+def _states(envs) -> np.ndarray:
+    return np.array([env.state for env in envs], dtype=np.float64).reshape(len(envs), -1)
+
+
+class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
     """gymnasium CartPole whose reward is 1 on surviving steps and 0 on the failing one.
+
+    The dynamics are gymnasium's ``CartPoleEnv.step`` written over a batch of envs (:meth:`step_batch`, the
+    same operations in the same order; ``step`` runs it on a batch of one). Physics attributes (``force_mag``,
+    ``length``, ``polemass_length``, ...) are read from each env at every step. gymnasium's warning for stepping
+    past a termination is not reproduced.
 
     Example:
         >>> env = RandomCartPoleEnv()
@@ -40,14 +57,45 @@ class RandomCartPoleEnv(CartPoleEnv):
         1.0
     """
 
-    def step(self, action):
-        obs, _, _, truncated, info = super().step(action)
-        failed = bool(abs(obs[0]) > _X_LIMIT or abs(obs[2]) > _THETA_LIMIT)
-        return obs, 0.0 if failed else 1.0, failed, truncated, info
+    _physics_attributes = ("force_mag", "polemass_length", "total_mass", "gravity", "length", "masspole", "tau")
+
+    def check_action(self, action) -> None:
+        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
+        assert self.state is not None, "Call reset before using step method."
+
+    @classmethod
+    def step_batch(cls, envs, action):
+        force_mag, polemass_length, total_mass, gravity, length, masspole, tau = _columns(
+            envs, cls._physics_attributes)
+        x, x_dot, theta, theta_dot = _states(envs).T
+        force = np.where(np.asarray(action).reshape(-1) == 1, force_mag, -force_mag)
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + polemass_length * np.square(theta_dot) * sintheta) / total_mass
+        thetaacc = (gravity * sintheta - costheta * temp) / (
+            length * (4.0 / 3.0 - masspole * np.square(costheta) / total_mass))
+        xacc = temp - polemass_length * thetaacc * costheta / total_mass
+        if envs[0].kinematics_integrator == "euler":
+            x, x_dot, theta, theta_dot = (x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot,
+                                          theta_dot + tau * thetaacc)
+        else:  # semi-implicit euler
+            x_dot = x_dot + tau * xacc
+            x = x + tau * x_dot
+            theta_dot = theta_dot + tau * thetaacc
+            theta = theta + tau * theta_dot
+        state = np.stack([x, x_dot, theta, theta_dot], axis=-1)
+        for env, row in zip(envs, state):
+            env.state = row
+        obs = state.astype(np.float32)
+        failed = (np.abs(obs[:, 0]) > _X_LIMIT) | (np.abs(obs[:, 2]) > _THETA_LIMIT)
+        return obs, np.where(failed, 0.0, 1.0), failed
 
 
-class RandomPendulumEnv(PendulumEnv):
+class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
     """gymnasium Pendulum with actions in ``[-1, 1]`` (torque ``2a``) and cost ``0.001 a^2``.
+
+    The step (:meth:`step_batch`, over a batch of envs; ``step`` runs it on a batch of one) reads the physics
+    attributes (``m``, ``l``, ``g``, ...) from each env at every step.
 
     Example:
         >>> env = RandomPendulumEnv()
@@ -56,20 +104,28 @@ class RandomPendulumEnv(PendulumEnv):
         array([1.], dtype=float32)
     """
 
+    _physics_attributes = ("m", "l", "g", "dt", "max_torque", "max_speed")
+
     def __init__(self, render_mode=None):
         super().__init__(render_mode=render_mode, g=10.0)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
 
-    def step(self, action):
-        th, thdot = self.state
-        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
-        u = self.max_torque * a
+    @classmethod
+    def step_batch(cls, envs, action):
+        m, length, g, dt, max_torque, max_speed = _columns(envs, cls._physics_attributes)
+        th, thdot = _states(envs).T
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(envs), -1)[:, 0], -1.0, 1.0)
+        u = max_torque * a
         cost = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * a**2
-        newthdot = thdot + (3 * self.g / (2 * self.l) * np.sin(th) + 3.0 / (self.m * self.l**2) * u) * self.dt
-        newthdot = np.clip(newthdot, -self.max_speed, self.max_speed)
-        self.state = np.array([th + newthdot * self.dt, newthdot])
-        self.last_u = u
-        return self._get_obs(), -float(cost), False, False, {}
+        newthdot = thdot + (3 * g / (2 * length) * np.sin(th) + 3.0 / (m * length**2) * u) * dt
+        newthdot = np.clip(newthdot, -max_speed, max_speed)
+        state = np.stack([th + newthdot * dt, newthdot], axis=-1)
+        for env, row, torque in zip(envs, state, u.tolist()):
+            env.state = row
+            env.last_u = torque
+        theta = state[:, 0]
+        obs = np.stack([np.cos(theta), np.sin(theta), state[:, 1]], axis=-1).astype(np.float32)
+        return obs, -cost, np.zeros(len(envs), dtype=bool)
 
 
 class _ClassicTask(Task):

@@ -22,6 +22,7 @@ from torchrl_cadm.envs.base import Task, get_task
 from torchrl_cadm.envs.randomize import regime_corners, sample_parameters
 from torchrl_cadm.envs.steppers import make_stepper
 
+_REUSED = ("observation", "step_count")  # emitted root entries read back (by identity) at the next step
 _HISTORY_SLOTS = (("observation_delta", "delta"), ("action", "hist_action"), ("mask", "mask"))
 
 
@@ -101,8 +102,8 @@ class FusedTaskEnv(EnvBase):
         self._last_obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)  # the guard's last finite obs
         # emitted tensors and the step's arrays (a plain dict: Module attribute assignment is slow on the hot path)
         self._cache: dict = {}
-        self._physics = {
-            name: torch.zeros(num_envs, *task.parameter_shape(name)) for name in task.parameter_names
+        self._physics = {  # float32 numpy arrays [num_envs, *shape]: the true parameters of every simulator
+            name: np.zeros((num_envs, *task.parameter_shape(name)), dtype=np.float32) for name in task.parameter_names
         }
 
     @property
@@ -153,7 +154,7 @@ class FusedTaskEnv(EnvBase):
         ones in place (their ``_version`` moved), so what is emitted is always the true physics."""
         emitted = self._cache.get("physics")
         if emitted is None or any(t._version != v for t, v in emitted[1]):
-            tensors = {name: self._out(value.clone()) for name, value in self._physics.items()}
+            tensors = {name: self._tensor(value.copy()) for name, value in self._physics.items()}
             emitted = (tensors, [(t, t._version) for t in tensors.values()])
             self._cache["physics"] = emitted
         return dict(emitted[0])
@@ -187,20 +188,18 @@ class FusedTaskEnv(EnvBase):
         """Draw and apply new physics for the simulators ``rows``, reset them; return their (finite) observations."""
         task = self.task
         obs = np.empty((len(rows), task.obs_dim), dtype=np.float32)
-        drawn = []
+        physics = self._physics
         for j, i in enumerate(rows):
             handle = self._handles[i]
             params = sample_parameters(task, self.corners, task.np_random(handle))
             task.set_physics(handle, params)
-            drawn.append(params)
+            for name, value in params.items():
+                physics[name][i] = value
             obs[j] = self._sims[i].reset()[0]
         self._stepper.after_reset(rows)
-        index = torch.tensor(rows)
-        for name in task.parameter_names:
-            values = torch.as_tensor(np.stack([params[name] for params in drawn]), dtype=torch.float32)
-            self._physics[name] = self._physics[name].index_put((index,), values)
         self._cache["physics"] = None
-        obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
+        if not np.isfinite(obs).all():
+            obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
         self._last_obs[rows] = obs
         return obs
 
@@ -222,7 +221,7 @@ class FusedTaskEnv(EnvBase):
         source = {
             "observation": self._emit("observation", obs),
             "physics": self._physics_td(),
-            "step_count": self._tensor(step_count),
+            "step_count": self._emit("step_count", step_count),
             "is_init": self._tensor(reset[:, None].copy()),
             "done": self._tensor(truncated.copy()),
             "terminated": self._tensor(np.zeros((n, 1), dtype=bool)),
@@ -235,25 +234,25 @@ class FusedTaskEnv(EnvBase):
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n, task = self.num_envs, self.task
-        action = tensordict.get("action")
+        action = tensordict._get_str("action", NO_DEFAULT)
         commands = _np(action)
         if task.discrete:
             commands = commands.argmax(-1)
         obs, reward, terminated, truncated, unstable = self._stepper.step(commands)
         reward = np.asarray(reward, dtype=np.float32)  # as GymWrapper casts the float rewards
-        if unstable.any() or not np.isfinite(obs.sum() + reward.sum()):
+        if np.count_nonzero(unstable) or not np.isfinite(obs.sum() + reward.sum()):
             bad = unstable | ~np.isfinite(obs).all(-1) | ~np.isfinite(reward)
             self._guard(bad, obs, reward, truncated)
         history = self._next_history(tensordict, action, obs) if self.history_length else None
         self._last_obs[:] = obs  # in place: a Module attribute assignment costs more than the copy
         # the rest in numpy (cheaper per call than torch on these small arrays), wrapped without copies
-        step_count = _np(tensordict.get("step_count")).reshape(n, 1) + 1
+        step_count = self._input_array(tensordict, "step_count", "step_count").reshape(n, 1) + 1
         terminated = terminated[:, None]
         truncated = truncated[:, None] | (step_count >= self.max_steps)
         done = terminated | truncated
         arrays = {"observation": obs, "terminated": terminated, "truncated": truncated, "done": done,
                   "step_count": step_count}
-        source = {key: (self._emit(key, value) if key == "observation" else self._tensor(value))
+        source = {key: (self._emit(key, value) if key in _REUSED else self._tensor(value))
                   for key, value in arrays.items()}
         source["reward"] = self._tensor(reward[:, None])
         source["physics"] = self._physics_td()
@@ -296,8 +295,7 @@ class FusedTaskEnv(EnvBase):
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``EnvBase.step`` without the generic post-processing ``_step`` output does not need (complete done
         keys, right shapes); partial steps (``"_step"``) and preset ``"next"`` entries take the generic path."""
-        keys = tensordict.keys()
-        if "_step" in keys or "next" in keys:
+        if tensordict._get_str("_step", None) is not None or tensordict._get_str("next", None) is not None:
             tensordict = super().step(tensordict)
             self._cache["last"] = None  # the generic path may have changed what _step returned
             return tensordict
@@ -321,9 +319,10 @@ class FusedTaskEnv(EnvBase):
             return tensordict, self.maybe_reset(root)
         source, arrays, history = last
         done = arrays["done"].reshape(-1)
-        extras = {key: value for key, value in tensordict.items()
+        entries = getattr(tensordict, "_tensordict", None)  # a TensorDict's own dict of entries
+        extras = {key: value for key, value in (tensordict.items() if entries is None else entries.items())
                   if key not in source and key not in ("next", "_reset") or key == "reward"}
-        if not done.any():
+        if not np.count_nonzero(done):
             root = {key: dict(value) if isinstance(value, dict) else value
                     for key, value in source.items() if key != "reward"}
             root.update((key, value.copy() if isinstance(value, TensorDictBase) else value)
@@ -348,7 +347,7 @@ class FusedTaskEnv(EnvBase):
         source = {
             "observation": self._emit("observation", obs),
             "physics": self._physics_td(),
-            "step_count": self._tensor(step_count),
+            "step_count": self._emit("step_count", step_count),
             "is_init": self._tensor(done[:, None].copy()),
             **{key: self._tensor(value) for key, value in flags.items()},
         }
@@ -357,14 +356,16 @@ class FusedTaskEnv(EnvBase):
             for array in history:
                 array[rows] = 0
             source["history"] = self._history_td(*history)
-        root = TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
-        if extras:
-            extras = TensorDict._new_unsafe(extras, batch_size=self.batch_size, device=self.device)
-            if not done.all():  # TorchRL pads the entries the reset does not write with zeros
-                keep = self._tensor(~done)
-                extras = extras.where(keep, other=extras.empty(), pad=0)
-            root.update(extras)
-        return root
+        if extras and not done.all():  # TorchRL pads the entries the reset does not write with zeros
+            keep = self._tensor(~done)
+            for key, value in extras.items():
+                if isinstance(value, TensorDictBase):
+                    extras[key] = value.where(keep, other=value.empty(), pad=0)
+                else:
+                    extras[key] = torch.where(keep.reshape(-1, *[1] * (value.ndim - 1)), value,
+                                              torch.zeros((), dtype=value.dtype, device=value.device))
+        source.update(extras)
+        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for sim in getattr(self, "_sims", ()):

@@ -4,8 +4,9 @@ Every stepper has ``step(commands) -> (obs [n, obs_dim] float32, reward [n], ter
 unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for each simulator) and
 ``after_reset(rows)``, called after the simulators ``rows`` were reset one by one. ``commands`` are the agent's
 actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
-stepper of the simulators' family when there is one, else :class:`LoopStepper`, which calls each simulator's
-gymnasium ``step``.
+stepper of the simulators' family when there is one (:class:`~torchrl_cadm.envs.mujoco.batch_step.MujocoBatchStepper`,
+or :class:`BatchedSimStepper` for :class:`BatchSteppedEnv` classes such as the classic-control envs), else
+:class:`LoopStepper`, which calls each simulator's gymnasium ``step``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,67 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_cadm.envs.base import Task
+
+
+class BatchSteppedEnv:
+    """Mixin for a gymnasium env whose ``step`` is a batched class method run on a batch of one.
+
+    Subclasses implement :meth:`step_batch` (advance several envs of the class at once, reading and writing
+    their state); ``step`` calls it with ``(self,)``, and :class:`BatchedSimStepper` with all the simulators
+    of a :class:`~torchrl_cadm.envs.FusedTaskEnv`, so the two paths run the same arithmetic.
+    """
+
+    @classmethod
+    def step_batch(cls, envs, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step ``envs`` with ``action`` (``[n, ...]``); return ``(obs [n, D] float32, reward [n] float64,
+        terminated [n] bool)``."""
+        raise NotImplementedError
+
+    def check_action(self, action) -> None:
+        """Validate one env's action before it is stepped (default: nothing)."""
+
+    def step(self, action):
+        self.check_action(action)
+        obs, reward, terminated = self.step_batch((self,), np.asarray(action)[None])
+        return obs[0], float(reward[0]), bool(terminated[0]), False, {}
+
+
+class BatchedSimStepper:
+    """Step simulators of one :class:`BatchSteppedEnv` class with a single :meth:`~BatchSteppedEnv.step_batch`.
+
+    Args:
+        sims: the gymnasium envs (see :meth:`supports`).
+
+    Example:
+        >>> from torchrl_cadm.envs.classic import RandomPendulumEnv
+        >>> sims = [RandomPendulumEnv() for _ in range(3)]
+        >>> for sim in sims:
+        ...     _ = sim.reset(seed=0)
+        >>> BatchedSimStepper(sims).step(np.zeros((3, 1)))[1].shape
+        (3,)
+    """
+
+    def __init__(self, sims):
+        if not self.supports(sims):
+            raise ValueError("BatchedSimStepper needs envs of one BatchSteppedEnv class that keep its step")
+        self.sims = tuple(sims)
+        self.env_class = type(sims[0])
+
+    @staticmethod
+    def supports(sims) -> bool:
+        """Whether ``sims`` are a non-empty sequence of one :class:`BatchSteppedEnv` class not overriding ``step``."""
+        if not sims or not isinstance(sims[0], BatchSteppedEnv):
+            return False
+        cls = type(sims[0])
+        return cls.step is BatchSteppedEnv.step and all(type(sim) is cls for sim in sims)
+
+    def step(self, commands: np.ndarray) -> tuple[np.ndarray, ...]:
+        obs, reward, terminated = self.env_class.step_batch(self.sims, commands)
+        n = len(self.sims)
+        return obs, reward, terminated, np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+
+    def after_reset(self, rows: list[int]) -> None:
+        """Nothing to do: :meth:`step` reads the simulators' state."""
 
 
 class LoopStepper:
@@ -85,8 +147,11 @@ def make_stepper(task: Task, handles, sims):
     from torchrl_cadm.envs.mujoco_tasks import MujocoTask
 
     if isinstance(task, MujocoTask) and MujocoBatchStepper.supports(sims):
-        stepper = MujocoBatchStepper(sims)
-        if type(task).unstable is not MujocoTask.unstable:
-            stepper = _UnstableOverride(stepper, task, handles)
-        return stepper
-    return LoopStepper(task, handles, sims)
+        stepper, own_unstable = MujocoBatchStepper(sims), MujocoTask.unstable
+    elif BatchedSimStepper.supports(sims):
+        stepper, own_unstable = BatchedSimStepper(sims), Task.unstable
+    else:
+        return LoopStepper(task, handles, sims)
+    if type(task).unstable is not own_unstable:
+        stepper = _UnstableOverride(stepper, task, handles)
+    return stepper

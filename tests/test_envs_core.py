@@ -183,7 +183,8 @@ def test_task_without_presets_asks_for_corners():
 
 
 def test_custom_regime():
-    env = make_env("pendulum", regime=[{"mass": [0.33], "length": [1.7]}], num_envs=2, history_length=1)
+    env = make_env("pendulum", regime=[{"mass": [0.33], "length": [1.7]}], num_envs=2, history_length=1,
+                   backend="serial")
     td = env.reset()
     assert torch.allclose(td["physics", "mass"], torch.full((2,), 0.33))
     sim = env.base_env._envs[0]._env.unwrapped

@@ -280,7 +280,7 @@ def test_base_env_is_device_less_on_cpu(envs):
 
 
 def test_guard_truncates_blown_up_mujoco_episode():
-    env = make_env("halfcheetah", regime="extreme", num_envs=1, seed=0, history_length=2)
+    env = make_env("halfcheetah", regime="extreme", num_envs=1, seed=0, history_length=2, backend="serial")
     td = env.reset()
     sim = unwrap_mujoco_env(env._envs[0])
     sim.data.qvel[:] = 1e12

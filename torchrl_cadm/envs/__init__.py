@@ -18,7 +18,7 @@ for _module in ("mujoco_tasks", "dmc"):
         if _err.name != f"torchrl_cadm.envs.{_module}":
             raise
 
-from torchrl_cadm.envs.factory import BACKENDS, make_env, make_single_env
+from torchrl_cadm.envs.factory import BACKENDS, default_backend, make_env, make_single_env
 from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.guard import InstabilityGuard
 from torchrl_cadm.envs.history import TransitionHistory
@@ -37,6 +37,7 @@ __all__ = [
     "Task",
     "TransitionHistory",
     "check_regime",
+    "default_backend",
     "get_task",
     "make_env",
     "make_single_env",

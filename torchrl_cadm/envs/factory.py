@@ -41,9 +41,11 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
 
     Layout (``backend="serial"`` / ``"parallel"``): ``TransformedEnv(SerialEnv|ParallelEnv(num_envs,
     make_single_env), Compose(TransitionHistory, StepCounter(max_steps=task.episode_length), InitTracker()))``.
-    ``backend="fused"`` gives a :class:`~torchrl_cadm.envs.fused.FusedTaskEnv`: the same keys, specs and, for
-    the same seed and actions, the same values, with the whole stack in one hand-written batched step
-    (gymnasium-based tasks only, not dm_control). The per-worker part (randomization and
+    ``backend="fused"`` (the default where supported, see :func:`default_backend`) gives a
+    :class:`~torchrl_cadm.envs.fused.FusedTaskEnv`: the same keys, specs and, for the same seed and actions, the
+    same values, with the whole stack in one hand-written batched step (gymnasium-based tasks only: dm_control
+    tasks default to ``"serial"``). A fused env is not a ``TransformedEnv``: its truncation limit is
+    ``env.max_steps``, and ``env.append_transform(t)`` returns a new ``TransformedEnv`` (use the returned env). The per-worker part (randomization and
     the instability guard) must sit next to each simulator; the history and step counting act on the
     whole batch at once. Batch size is ``[num_envs]`` (also for one env).
 
@@ -59,7 +61,8 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
         mp_start_method: multiprocessing start method of the :class:`~torchrl.envs.ParallelEnv` workers
             (``"fork"`` starts much faster than TorchRL's default ``"spawn"``); ignored for serial envs.
         backend: ``"serial"``, ``"parallel"`` or ``"fused"``. ``None`` (default): ``"parallel"`` if
-            ``parallel`` else ``"serial"``.
+            ``parallel``, else :func:`default_backend` (``"fused"`` for gymnasium-based tasks, ``"serial"`` for
+            dm_control tasks).
 
     Raises:
         ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``,
@@ -80,7 +83,7 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
         raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
     if isinstance(history_length, bool) or not isinstance(history_length, int) or history_length < 0:
         raise ValueError(f"history_length must be an int >= 0, got {history_length!r}")
-    backend = _check_backend(backend, parallel)
+    backend = _check_backend(backend, parallel, task)
     if backend == "fused":
         env = FusedTaskEnv(task, regime, num_envs, device=device, history_length=history_length)
         if seed is not None:
@@ -105,9 +108,20 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
 BACKENDS = ("serial", "parallel", "fused")
 
 
-def _check_backend(backend: str | None, parallel: bool) -> str:
+def default_backend(task: Task | str) -> str:
+    """The backend ``make_env`` uses when none is given (and ``parallel`` is false): ``"fused"`` for the tasks
+    :class:`~torchrl_cadm.envs.fused.FusedTaskEnv` supports (those built on gymnasium simulators), else ``"serial"``.
+
+    Example:
+        >>> default_backend("halfcheetah"), default_backend("dmc_walker_walk")
+        ('fused', 'serial')
+    """
+    return "fused" if FusedTaskEnv.supports(task) else "serial"
+
+
+def _check_backend(backend: str | None, parallel: bool, task: Task) -> str:
     if backend is None:
-        return "parallel" if parallel else "serial"
+        return "parallel" if parallel else default_backend(task)
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
     if parallel and backend != "parallel":

@@ -47,7 +47,11 @@ class FusedTaskEnv(EnvBase):
 
     ``set_seed(s)`` seeds simulator ``i`` with the ``i``-th seed of TorchRL's seed chain, as ``SerialEnv``
     does: the same seed gives the same parameter sequences and initial states as the serial backend.
-    dm_control tasks (no gymnasium simulator) are not supported; use ``backend="serial"`` for them.
+    dm_control tasks (no gymnasium simulator) are not supported (:meth:`supports`); use ``backend="serial"``.
+
+    The simulators are stepped by the batched stepper of their family (:mod:`torchrl_cadm.envs.steppers`:
+    MuJoCo envs through their ``MjData`` with batched observations and rewards, classic-control envs with one
+    numpy step for all), or one by one through their gymnasium ``step`` for any other env class.
 
     Args:
         task: a :class:`~torchrl_cadm.envs.Task` (built on a gymnasium env) or its name.
@@ -55,6 +59,10 @@ class FusedTaskEnv(EnvBase):
         num_envs: number of simulators (batch size ``[num_envs]``).
         device: device of the outputs (the simulators run on the CPU).
         history_length: K of the transition history (0: no history keys).
+        corners_per_env: optional, one regime per simulator (a name or a custom list of corners; e.g. one
+            corner each, ``[[corner_a], [corner_b], ...]``): simulator ``i`` draws its physics from
+            ``corners_per_env[i]`` instead of ``regime`` (``regime`` then only names the env), as a
+            ``SerialEnv`` of ``make_single_env(task, corners_per_env[i])`` would.
 
     Attributes:
         max_steps: the truncation limit (``task.episode_length``; may be changed between episodes).
@@ -62,7 +70,7 @@ class FusedTaskEnv(EnvBase):
 
     Raises:
         ValueError: unknown task or regime, a task without a gymnasium simulator, bad ``num_envs`` /
-            ``history_length``.
+            ``history_length``, ``corners_per_env`` not of length ``num_envs``.
 
     Example:
         >>> env = FusedTaskEnv("pendulum", "train", num_envs=3, history_length=4)
@@ -73,9 +81,9 @@ class FusedTaskEnv(EnvBase):
     """
 
     def __init__(self, task: Task | str, regime="train", num_envs: int = 1, *,
-                 device: str | torch.device = "cpu", history_length: int = 10):
+                 device: str | torch.device = "cpu", history_length: int = 10, corners_per_env=None):
         task = get_task(task)
-        if task.gym_id is None:
+        if not self.supports(task):
             raise ValueError(
                 f"backend 'fused' needs a task built on a gymnasium simulator; {task.name!r} is not "
                 "(dm_control tasks): use backend 'serial' or 'parallel'"
@@ -88,6 +96,13 @@ class FusedTaskEnv(EnvBase):
         self.task = task
         self.regime = regime
         self.corners = regime_corners(task, regime)
+        if corners_per_env is None:
+            self._env_corners = [self.corners] * num_envs
+        else:
+            if len(corners_per_env) != num_envs:
+                raise ValueError(f"corners_per_env must give one regime per env ({num_envs}), "
+                                 f"got {len(corners_per_env)}")
+            self._env_corners = [regime_corners(task, corners) for corners in corners_per_env]
         self.num_envs = num_envs
         self.history_length = history_length
         self.max_steps = task.episode_length
@@ -105,6 +120,16 @@ class FusedTaskEnv(EnvBase):
         self._physics = {  # float32 numpy arrays [num_envs, *shape]: the true parameters of every simulator
             name: np.zeros((num_envs, *task.parameter_shape(name)), dtype=np.float32) for name in task.parameter_names
         }
+
+    @staticmethod
+    def supports(task: Task | str) -> bool:
+        """Whether the task can be fused: it is built on a gymnasium simulator (``task.gym_id`` is not ``None``).
+
+        Example:
+            >>> FusedTaskEnv.supports("halfcheetah"), FusedTaskEnv.supports("dmc_cheetah_run")
+            (True, False)
+        """
+        return get_task(task).gym_id is not None
 
     @property
     def handles(self) -> tuple:
@@ -191,7 +216,7 @@ class FusedTaskEnv(EnvBase):
         physics = self._physics
         for j, i in enumerate(rows):
             handle = self._handles[i]
-            params = sample_parameters(task, self.corners, task.np_random(handle))
+            params = sample_parameters(task, self._env_corners[i], task.np_random(handle))
             task.set_physics(handle, params)
             for name, value in params.items():
                 physics[name][i] = value

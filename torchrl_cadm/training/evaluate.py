@@ -29,6 +29,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, StepCounter, 
 
 from torchrl_cadm.envs.base import Task
 from torchrl_cadm.envs.factory import make_single_env
+from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.history import TransitionHistory
 from torchrl_cadm.envs.randomize import regime_corners
 
@@ -36,6 +37,10 @@ from torchrl_cadm.envs.randomize import regime_corners
 def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, *, history_length: int,
                   device: str | torch.device = "cpu") -> tuple[EnvBase, list[tuple[str, int, dict]]]:
     """A batched env with ``episodes_per_corner`` sub-envs pinned to each corner of each regime.
+
+    Gymnasium-based tasks get a :class:`~torchrl_cadm.envs.FusedTaskEnv` with one corner per sub-env
+    (``corners_per_env``), dm_control tasks a ``SerialEnv`` of ``make_single_env`` (one corner each) under the
+    history and step-counting transforms; both draw the same physics for the same seed.
 
     Args:
         task: the task.
@@ -49,12 +54,13 @@ def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, 
     """
     if episodes_per_corner < 1:
         raise ValueError(f"episodes_per_corner must be >= 1, got {episodes_per_corner}")
-    layout, makers = [], []
-    for regime in regimes:
-        for c, corner in enumerate(regime_corners(task, regime)):
-            for _ in range(episodes_per_corner):
-                layout.append((regime, c, corner))
-                makers.append(functools.partial(make_single_env, task.name, [corner], device))
+    layout = [(regime, c, corner) for regime in regimes
+              for c, corner in enumerate(regime_corners(task, regime)) for _ in range(episodes_per_corner)]
+    if FusedTaskEnv.supports(task):  # the default backend of make_env, with one pinned corner per env
+        env = FusedTaskEnv(task, regimes[0], len(layout), device=device, history_length=history_length,
+                           corners_per_env=[[corner] for _, _, corner in layout])
+        return env, layout
+    makers = [functools.partial(make_single_env, task.name, [corner], device) for _, _, corner in layout]
     batched = SerialEnv(len(makers), makers, device=device)
     transforms = [TransitionHistory(history_length, task.obs_dim, task.action_dim)] if history_length > 0 else []
     transforms += [StepCounter(max_steps=task.episode_length), InitTracker()]

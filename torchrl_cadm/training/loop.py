@@ -118,16 +118,29 @@ def collect(env, policy, num_episodes: int, seed: int, exclude_keys: Sequence = 
 
 
 def _step_counter(env):
-    from torchrl.envs import StepCounter
+    """What holds the truncation limit ``max_steps`` of a ``make_env``-style env: a ``FusedTaskEnv`` (possibly
+    under appended transforms) or the ``StepCounter`` of a ``TransformedEnv``."""
+    from torchrl.envs import Compose, StepCounter, TransformedEnv
 
-    for t in env.transform:
-        if isinstance(t, StepCounter):
-            return t
-    raise ValueError(f"{env} has no StepCounter transform")
+    from torchrl_cadm.envs import FusedTaskEnv
+
+    current = env
+    while True:
+        if isinstance(current, FusedTaskEnv):
+            return current
+        if not isinstance(current, TransformedEnv):
+            break
+        transforms = current.transform
+        for t in transforms if isinstance(transforms, Compose) else [transforms]:
+            if isinstance(t, StepCounter):
+                return t
+        current = current.base_env
+    raise ValueError(f"{env} has no StepCounter transform and is not a FusedTaskEnv")
 
 
 def set_episode_length(env, steps: int) -> None:
-    """Truncate the episodes of a ``make_env``-style env at ``steps`` (its ``StepCounter``'s limit)."""
+    """Truncate the episodes of a ``make_env``-style env at ``steps`` (its ``StepCounter``'s or ``FusedTaskEnv``'s
+    ``max_steps``)."""
     _step_counter(env).max_steps = int(steps)
 
 
@@ -245,13 +258,13 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     collect_env = make_env(task, "train", num_envs=p["num_envs"], seed=cfg["seed"], device=device,
                            history_length=m["history_length"])
     set_episode_length(collect_env, steps)
-    _append_method_transforms(collect_env, parts)
+    collect_env = _append_method_transforms(collect_env, parts)
     eval_env, layout = None, None
     if p["eval_episodes_per_corner"] > 0:
         eval_env, layout = make_eval_env(task, p["eval_regimes"], p["eval_episodes_per_corner"],
                                          history_length=m["history_length"], device=device)
         set_episode_length(eval_env, steps)
-        _append_method_transforms(eval_env, parts)
+        eval_env = _append_method_transforms(eval_env, parts)
     status = "running"  # what results.json says while the run goes on
     bar = _Progress(bool(cfg["progress"]), p["iterations"], first, f"{cfg['method']}/{cfg['task']}")
 
@@ -327,10 +340,14 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     return out
 
 
-def _append_method_transforms(env, parts) -> None:
-    """Append the method's own env transforms (fresh instances per env), if it has any."""
+def _append_method_transforms(env, parts):
+    """Append the method's own env transforms (fresh instances per env), if it has any; return the env to use.
+
+    On a ``TransformedEnv`` ``append_transform`` appends in place; on any other env (e.g. the fused backend's
+    ``FusedTaskEnv``) it returns a new ``TransformedEnv``, hence the returned env."""
     for transform in (parts.env_transforms() if parts.env_transforms is not None else ()):
-        env.append_transform(transform)
+        env = env.append_transform(transform)
+    return env
 
 
 def _write_outputs(run_dir: str, results: dict, cfg: Mapping) -> None:

@@ -109,3 +109,82 @@ def test_episode_length_truncates_at_200():
     td = env.rollout(230)
     assert td.batch_size[1] == 200
     assert td["next", "truncated"][0, -1].item() and not td["next", "truncated"][0, :-1].any()
+
+
+# ---------------------------------------------------------------------- the batched step (fused backend)
+def _classic_sims(name: str, n: int):
+    task = get_task(name)
+    handles = [task.make_base_env() for _ in range(n)]
+    rng = np.random.default_rng(1)
+    for i, handle in enumerate(handles):
+        from torchrl_cadm.envs import sample_parameters
+
+        task.set_physics(handle, sample_parameters(task, "extreme" if i % 2 else "train", rng))
+        task.gym_env(handle).reset(seed=i)
+    return [task.gym_env(handle) for handle in handles]
+
+
+def _actions(name, rng, n):
+    return rng.integers(0, 2, n) if name == "cartpole" else rng.uniform(-1.5, 1.5, (n, 1)).astype(np.float32)
+
+
+@pytest.mark.parametrize("name", CLASSIC)
+def test_batched_step_equals_each_env_step(name):
+    """One BatchedSimStepper step of several envs (different physics) == each env's own step, bit for bit."""
+    from torchrl_cadm.envs.steppers import BatchedSimStepper
+
+    n = 4
+    batched, single = _classic_sims(name, n), _classic_sims(name, n)
+    stepper = BatchedSimStepper(batched)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        action = _actions(name, rng, n)
+        obs, reward, terminated, _, _ = stepper.step(action)
+        for i, env in enumerate(single):
+            o, r, term, _, _ = env.step(int(action[i]) if name == "cartpole" else action[i])
+            assert np.array_equal(obs[i], o) and reward[i] == r and terminated[i] == term
+            assert np.array_equal(batched[i].state, env.state)
+
+
+def test_cartpole_batched_step_is_gymnasiums_dynamics():
+    """The batched CartPole dynamics are gymnasium's CartPoleEnv.step, bit for bit (reward: the task's rule)."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    ours, ref = get_task("cartpole").make_base_env()._env, CartPoleEnv()
+    for env in (ours, ref):
+        env.force_mag, env.length = 13.0, 0.35
+        env.polemass_length = env.masspole * env.length
+        env.reset(seed=3)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        action = int(rng.integers(2))
+        o, r, term, _, _ = ours.step(action)
+        o_ref, _, _, _, _ = ref.step(action)
+        assert np.array_equal(o, o_ref) and np.array_equal(ours.state, ref.state)
+        failed = abs(o_ref[0]) > 2.4 or abs(o_ref[2]) > 12 * 2 * math.pi / 360
+        assert term == failed and r == (0.0 if failed else 1.0)
+        if term:
+            break
+
+
+def test_pendulum_batched_step_matches_the_scalar_formula():
+    """Pendulum's batched numpy step against the scalar gymnasium-style formula: the same states; the reward
+    within 1e-12 (numpy's vectorized x**2 is x*x, Python's scalar ** is pow: they may differ in the last bit)."""
+    from gymnasium.envs.classic_control.pendulum import angle_normalize
+
+    env = get_task("pendulum").make_base_env()._env
+    env.m, env.l = 1.3, 0.7
+    env.reset(seed=0)
+    th, thdot = (float(v) for v in env.state)
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        a = float(rng.uniform(-1.5, 1.5))
+        obs, reward, _, _, _ = env.step(np.array([a], dtype=np.float32))
+        a = min(max(float(np.float32(a)), -1.0), 1.0)
+        cost = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * a**2
+        thdot = thdot + (3 * env.g / (2 * env.l) * math.sin(th) + 3.0 / (env.m * env.l**2) * 2.0 * a) * env.dt
+        thdot = min(max(thdot, -env.max_speed), env.max_speed)
+        th = th + thdot * env.dt
+        assert reward == pytest.approx(-cost, rel=0, abs=1e-12)
+        assert np.allclose(env.state, [th, thdot], rtol=0, atol=1e-12)
+        assert np.allclose(obs, np.array([math.cos(th), math.sin(th), thdot], dtype=np.float32), rtol=0, atol=1e-6)

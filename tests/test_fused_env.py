@@ -189,3 +189,114 @@ def test_backend_errors():
     if dmc:
         with pytest.raises(ValueError, match="backend 'serial' or 'parallel'"):
             make_env(dmc[0], backend="fused")
+
+
+# ---------------------------------------------------------------------- default backend, pinned corners
+def test_fused_is_the_default_backend_where_supported():
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_cadm.envs import default_backend
+
+    for name in GYM_TASKS:
+        assert default_backend(name) == "fused"
+    assert isinstance(make_env("pendulum", num_envs=2, history_length=1), FusedTaskEnv)
+    assert isinstance(make_env("pendulum", num_envs=2, history_length=1, backend="serial"), TransformedEnv)
+    for name in (n for n in task_names() if n.startswith("dmc_")):
+        assert default_backend(name) == "serial" and not FusedTaskEnv.supports(name)
+
+
+def test_corners_per_env_equals_a_serial_env_of_pinned_corners():
+    """make_eval_env's layout: env i draws only from its own corner, as SerialEnv(make_single_env(task, [c_i]))."""
+    from torchrl.envs import Compose, InitTracker, SerialEnv, StepCounter, TransformedEnv
+
+    from torchrl_cadm.envs import TransitionHistory, make_single_env, regime_corners
+    from torchrl_cadm.training.evaluate import make_eval_env
+
+    task = short_task("cartpole", 5)
+    corners = regime_corners(task, "moderate") + regime_corners(task, "extreme")
+    fused = FusedTaskEnv(task, "moderate", 4, history_length=2, corners_per_env=[[c] for c in corners])
+    serial = TransformedEnv(
+        SerialEnv(4, [lambda c=c: make_single_env(task, [c]) for c in corners]),
+        Compose(TransitionHistory(2, task.obs_dim, task.action_dim), StepCounter(max_steps=5), InitTracker()))
+    assert fused.set_seed(3) == serial.set_seed(3)
+    actions = random_actions(task, 16, 4)
+    data_s, roots_s = drive(serial, actions)
+    data_f, roots_f = drive(fused, actions)
+    assert_same(data_s, data_f)
+    assert_same(roots_s, roots_f)
+    forces = data_f["physics", "force"]
+    for i, corner in enumerate(corners):
+        assert set(forces[i].tolist()) <= set(corner["force"])
+    env, layout = make_eval_env(get_task("pendulum"), ["moderate", "extreme"], 2, history_length=3)
+    assert isinstance(env, FusedTaskEnv) and env.batch_size == (len(layout),) == (8,)
+    with pytest.raises(ValueError, match="one regime per env"):
+        FusedTaskEnv("pendulum", num_envs=2, corners_per_env=["train"])
+
+
+# ---------------------------------------------------------------------- hot-path caches keep behaviour
+def test_physics_written_in_place_is_emitted_again_true():
+    env = make_env("pendulum", "extreme", num_envs=2, seed=0, history_length=0)
+    td = env.reset()
+    truth = td["physics", "mass"].clone()
+    td["physics", "mass"].zero_()  # someone writes into the emitted tensor
+    out, _ = env.step_and_maybe_reset(td.set("action", torch.zeros(2, 1)))
+    assert torch.equal(out["next", "physics", "mass"], truth)
+
+
+def test_user_edited_inputs_are_read_not_the_cached_arrays():
+    """The history and step count come from the input tensordict even when it holds new tensors or edits."""
+    serial, fused = both("pendulum", regime="train", num_envs=2, seed=1, history_length=3)
+    outs = []
+    for env in (serial, fused):
+        td = env.reset()
+        td.set("action", torch.ones(2, 1))
+        _, td = env.step_and_maybe_reset(td)
+        td["observation"][0] += 1.0  # edited in place
+        td.set("step_count", td["step_count"] + 5)  # replaced
+        td.set(("history", "observation_delta"), td["history", "observation_delta"] * 2)
+        outs.append(env.step(td.set("action", torch.zeros(2, 1)))["next"])
+    assert_same(*outs)
+
+
+def test_auto_reset_of_extra_root_entries_matches_torchrl():
+    """Entries the env does not write (policy outputs, nested too) are zeroed for the reset envs at a partial
+    auto-reset and kept at a full one, as TorchRL's maybe_reset does."""
+    task = short_task("pendulum", 3)
+    serial, fused = both(task, regime="train", num_envs=3, seed=0, history_length=1)
+    roots = []
+    for env in (serial, fused):
+        td = env.reset()
+        _, td = env.step_and_maybe_reset(td.set("action", torch.zeros(3, 1)))
+        td = env.reset(td.set("_reset", torch.tensor([[True], [False], [True]])))  # staggered episodes
+        out = []
+        for t in range(7):
+            td.set("action", torch.full((3, 1), 0.5))
+            td.set(("policy", "state"), torch.full((3, 2), float(t + 1)))
+            _, td = env.step_and_maybe_reset(td)
+            out.append(td.clone())
+        roots.append(torch.stack(out, 1))
+    assert_same(*roots)
+    zeroed = (roots[1]["policy", "state"] == 0).all(-1)
+    assert zeroed.any() and not zeroed.all()
+
+
+def test_each_family_gets_its_batched_stepper():
+    from test_envs_core import _WarningTask
+
+    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+    from torchrl_cadm.envs.steppers import BatchedSimStepper, LoopStepper
+
+    kinds = {name: type(FusedTaskEnv(name, num_envs=2, history_length=0)._stepper).__name__ for name in GYM_TASKS}
+    assert {kinds[n] for n in ("halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid")} == {
+        MujocoBatchStepper.__name__}
+    assert kinds["cartpole"] == kinds["pendulum"] == BatchedSimStepper.__name__
+    nominal = [{"mass": [1.0], "length": [1.0]}]
+    assert isinstance(FusedTaskEnv(_BlowUpTask(), nominal)._stepper, LoopStepper)  # its simulator overrides step
+    warned = FusedTaskEnv(_WarningTask(), nominal, history_length=0)  # the task overrides unstable
+    td = warned.reset()
+    flags = []
+    with pytest.warns(RuntimeWarning, match="unstable"):
+        for _ in range(3):
+            out, td = warned.step_and_maybe_reset(td.set("action", torch.zeros(1, 1)))
+            flags.append(bool(out["next", "truncated"]))
+    assert flags == [False, True, False]

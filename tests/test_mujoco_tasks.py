@@ -290,3 +290,57 @@ def test_guard_truncates_blown_up_mujoco_episode():
     assert out["next", "truncated"].all() and out["next", "done"].all()
     assert torch.isfinite(out["next", "observation"]).all()
     env.close()
+
+
+# ---------------------------------------------------------------------- the fused backend's batched stepper
+def _sims_with_varied_physics(task_name: str, n: int):
+    """``n`` simulators of the task, each with its own physics (the task's own set_physics) and initial state."""
+    task = get_task(task_name)
+    handles = [task.make_base_env() for _ in range(n)]
+    corners = task.regime_corners("extreme") + task.regime_corners("train")
+    for i, handle in enumerate(handles):
+        corner = corners[i % len(corners)]
+        params = {p: _encode(task, p, values[i % len(values)]) for p, values in corner.items()}
+        task.set_physics(handle, params)
+        task.gym_env(handle).reset(seed=i)
+    return [task.gym_env(handle) for handle in handles]
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_batch_stepper_equals_each_env_step(name):
+    """MujocoBatchStepper (the fused backend) gives bit for bit what env.step gives, env by env."""
+    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+
+    n = 3
+    batched, single = _sims_with_varied_physics(name, n), _sims_with_varied_physics(name, n)
+    stepper = MujocoBatchStepper(batched)
+    rng = np.random.default_rng(0)
+    for _ in range(15):
+        action = rng.uniform(-1.5, 1.5, (n, single[0].action_space.shape[0])).astype(np.float32)
+        obs, reward, terminated, truncated, unstable = stepper.step(action)
+        for i, env in enumerate(single):
+            o, r, term, trunc, _ = env.step(action[i])
+            assert np.array_equal(obs[i], o) and reward[i] == r
+            assert not (term or trunc or terminated[i] or truncated[i])
+            assert unstable[i] == get_task(name).unstable(env)
+            assert np.array_equal(batched[i].data.qpos, env.data.qpos)
+            assert np.array_equal(batched[i].data.qvel, env.data.qvel)
+    assert obs.dtype == np.float32 and reward.shape == (n,)
+
+
+def test_batch_stepper_flags_instability_and_refuses_overridden_steps():
+    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+
+    sims = _sims_with_varied_physics("halfcheetah", 2)
+    sims[1].data.qvel[:] = 1e12
+    *_, unstable = MujocoBatchStepper(sims).step(np.zeros((2, 6)))
+    assert unstable.tolist() == [False, True] and sims[1].last_step_warned
+
+    class OwnStep(type(sims[0])):
+        def step(self, action):
+            return super().step(action)
+
+    assert not MujocoBatchStepper.supports([OwnStep()])
+    assert not MujocoBatchStepper.supports(sims + [get_task("ant").make_gym_env()])
+    with pytest.raises(ValueError, match="one class"):
+        MujocoBatchStepper([OwnStep()])

@@ -36,7 +36,7 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
     Example:
         >>> import sys, time
         >>> sorted(run_metadata(sys.argv, time.time()))[:3]
-        ['command', 'cpu_count', 'date']
+        ['command', 'commit', 'cpu_count']
     """
     commit = _git("rev-parse", "HEAD")
     status = _git("status", "--porcelain", "--untracked-files=no")

@@ -133,8 +133,9 @@ class PlanningStep:
             self._batch = batch
         return self._w_in_per_env, self._bias_per_env
 
-    @torch.no_grad()
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        # no no_grad() wrapper here (it costs more per call than a small step's elementwise work): the weights are
+        # detached, and the planners call it under no_grad
         e = self.ensemble_size
         key = (obs.shape, action.shape)
         if key != self._last_shapes:  # torch.broadcast_shapes costs more than a small step's matmul

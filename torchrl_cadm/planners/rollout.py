@@ -103,6 +103,7 @@ def imagined_returns(
     propagation: str = "ts_inf",
     sample: bool = True,
     generator: torch.Generator | None = None,
+    step=None,
 ) -> torch.Tensor:
     """Particle-mean returns of candidate action sequences under ``model``.
 
@@ -116,6 +117,8 @@ def imagined_returns(
         propagation: ``"ts_inf"`` (particle keeps its member) or ``"ts_1"`` (re-drawn each step).
         sample: sample probabilistic members (``False``: use their means).
         generator: RNG for the TS-1 re-draws.
+        step: ``model.planning_step(context, sample)`` built for this very ``context`` and ``sample`` (a planner
+            builds it once per plan and passes it to every iteration); ``None``: built here when the model has it.
 
     Returns:
         ``[B, N]`` returns (mean over particles); ``-inf`` where non-finite.
@@ -143,7 +146,7 @@ def imagined_returns(
         raise ValueError("propagation 'ts_1' needs a stateless model; use 'ts_inf' for stateful models")
     steps = actions.movedim(2, 0)[:, None, :, :, None, :]  # [H, 1, B, N, 1, A] view
     if model_state is None and (propagation == "ts_inf" or e == 1):
-        fast_step = model_api.planning_step(model, context, sample=sample)
+        fast_step = step if step is not None else model_api.planning_step(model, context, sample=sample)
         if fast_step is not None:
             total = _returns_of_trajectory(fast_step, task, state_obs, steps)
             returns = total.mean(dim=(0, 3))

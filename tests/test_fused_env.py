@@ -14,6 +14,7 @@ from torchrl_cadm.envs.mujoco.gym_envs import unwrap_mujoco_env
 from test_envs_core import _BlowUpTask  # pendulum whose state turns NaN on step 3 when the mass is >= 1e6
 
 GYM_TASKS = ["cartpole", "pendulum", "halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid"]
+DMC_TASKS = [name for name in task_names() if name.startswith("dmc_")]
 
 
 def short_task(name: str, episode_length: int):
@@ -78,6 +79,25 @@ def test_fused_equals_serial(name):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         check_env_specs(fused)
+
+
+@pytest.mark.parametrize("name", DMC_TASKS)
+def test_fused_dmc_equals_serial(name):
+    """dm_control tasks: the suite envs stepped directly give the serial data, also when the suite's own time
+    limit (a LAST step with discount 1: truncation) comes before the step counter's."""
+    task = short_task(name, 6)
+    serial, fused = both(task, regime="moderate", num_envs=2, seed=5, history_length=3)
+    for key in ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec"):
+        assert getattr(serial, key) == getattr(fused, key), key
+    for handle in [*(worker.base_env for worker in serial.base_env._envs), *fused.handles]:
+        handle._env._step_limit = 4  # the suite env's own episode limit
+    actions = random_actions(task, 12, 2)
+    mask = torch.tensor([[False], [True]])
+    data_s, roots_s = drive(serial, actions, partial_reset_at=2, mask=mask)
+    data_f, roots_f = drive(fused, actions, partial_reset_at=2, mask=mask)
+    assert_same(data_s, data_f)
+    assert_same(roots_s, roots_f)
+    assert data_f["next", "truncated"][0, 3].item() and data_f["next", "step_count"][0, 3].item() == 4
 
 
 def test_cartpole_terminations_match():
@@ -185,10 +205,10 @@ def test_backend_errors():
         FusedTaskEnv("pendulum", num_envs=0)
     with pytest.raises(ValueError, match="history_length"):
         FusedTaskEnv("pendulum", history_length=-1)
-    dmc = [name for name in task_names() if name.startswith("dmc_")]
-    if dmc:
-        with pytest.raises(ValueError, match="backend 'serial' or 'parallel'"):
-            make_env(dmc[0], backend="fused")
+    no_sim = type("NoSimPendulum", (type(get_task("pendulum")),), {"gym_id": None})()
+    with pytest.raises(ValueError, match="backend 'serial' or 'parallel'"):
+        make_env(no_sim, backend="fused")
+    assert make_env(no_sim, num_envs=1, history_length=0).__class__.__name__ == "TransformedEnv"  # serial default
 
 
 # ---------------------------------------------------------------------- default backend, pinned corners
@@ -197,12 +217,10 @@ def test_fused_is_the_default_backend_where_supported():
 
     from torchrl_cadm.envs import default_backend
 
-    for name in GYM_TASKS:
+    for name in GYM_TASKS + DMC_TASKS:
         assert default_backend(name) == "fused"
     assert isinstance(make_env("pendulum", num_envs=2, history_length=1), FusedTaskEnv)
     assert isinstance(make_env("pendulum", num_envs=2, history_length=1, backend="serial"), TransformedEnv)
-    for name in (n for n in task_names() if n.startswith("dmc_")):
-        assert default_backend(name) == "serial" and not FusedTaskEnv.supports(name)
 
 
 def test_corners_per_env_equals_a_serial_env_of_pinned_corners():

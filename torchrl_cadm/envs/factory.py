@@ -43,8 +43,8 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
     make_single_env), Compose(TransitionHistory, StepCounter(max_steps=task.episode_length), InitTracker()))``.
     ``backend="fused"`` (the default where supported, see :func:`default_backend`) gives a
     :class:`~torchrl_cadm.envs.fused.FusedTaskEnv`: the same keys, specs and, for the same seed and actions, the
-    same values, with the whole stack in one hand-written batched step (gymnasium-based tasks only: dm_control
-    tasks default to ``"serial"``). A fused env is not a ``TransformedEnv``: its truncation limit is
+    same values, with the whole stack in one hand-written batched step (every registered task; a custom task
+    on another kind of simulator defaults to ``"serial"``). A fused env is not a ``TransformedEnv``: its truncation limit is
     ``env.max_steps``, and ``env.append_transform(t)`` returns a new ``TransformedEnv`` (use the returned env). The per-worker part (randomization and
     the instability guard) must sit next to each simulator; the history and step counting act on the
     whole batch at once. Batch size is ``[num_envs]`` (also for one env).
@@ -61,12 +61,11 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
         mp_start_method: multiprocessing start method of the :class:`~torchrl.envs.ParallelEnv` workers
             (``"fork"`` starts much faster than TorchRL's default ``"spawn"``); ignored for serial envs.
         backend: ``"serial"``, ``"parallel"`` or ``"fused"``. ``None`` (default): ``"parallel"`` if
-            ``parallel``, else :func:`default_backend` (``"fused"`` for gymnasium-based tasks, ``"serial"`` for
-            dm_control tasks).
+            ``parallel``, else :func:`default_backend` (``"fused"`` wherever supported).
 
     Raises:
         ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``,
-            unknown ``backend``, ``backend`` contradicting ``parallel=True``, ``"fused"`` for a dm_control task.
+            unknown ``backend``, ``backend`` contradicting ``parallel=True``, ``"fused"`` for an unsupported task.
 
     Example:
         >>> env = make_env("cartpole", "train", num_envs=2, seed=0, history_length=5)
@@ -110,11 +109,12 @@ BACKENDS = ("serial", "parallel", "fused")
 
 def default_backend(task: Task | str) -> str:
     """The backend ``make_env`` uses when none is given (and ``parallel`` is false): ``"fused"`` for the tasks
-    :class:`~torchrl_cadm.envs.fused.FusedTaskEnv` supports (those built on gymnasium simulators), else ``"serial"``.
+    :class:`~torchrl_cadm.envs.fused.FusedTaskEnv` supports (gymnasium simulators, dm_control suite tasks: every
+    registered task), else ``"serial"`` (a custom task on another simulator).
 
     Example:
         >>> default_backend("halfcheetah"), default_backend("dmc_walker_walk")
-        ('fused', 'serial')
+        ('fused', 'fused')
     """
     return "fused" if FusedTaskEnv.supports(task) else "serial"
 

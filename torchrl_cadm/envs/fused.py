@@ -2,10 +2,11 @@
 
 ``make_env(backend="serial")`` composes TorchRL pieces (``SerialEnv`` of ``GymWrapper`` + ``RandomizePhysics`` +
 ``InstabilityGuard``, then ``TransitionHistory``, ``StepCounter``, ``InitTracker``); each piece costs a
-TensorDict round trip per step. :class:`FusedTaskEnv` holds the ``num_envs`` gymnasium simulators in-process,
-steps them in one Python loop into numpy arrays and does the randomization, the instability
-guard, the history, the step counting and ``is_init`` with batched numpy ops, building one TensorDict per
-batch step. Keys, shapes, dtypes, specs and (for the same seed and actions) every value equal ``make_env``'s.
+TensorDict round trip per step. :class:`FusedTaskEnv` holds the ``num_envs`` simulators in-process, steps them
+with its family's stepper (:mod:`torchrl_cadm.envs.steppers`) into numpy arrays and does the randomization, the
+instability guard, the history, the step counting, ``is_init`` and the auto-reset with batched numpy ops,
+building one TensorDict per output. Keys, shapes, dtypes, specs and (for the same seed and actions) every value
+equal the serial backend's. It is ``make_env``'s default backend.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def _np(tensor: torch.Tensor) -> np.ndarray:
 
 
 class FusedTaskEnv(EnvBase):
-    """``num_envs`` randomized simulators of a gymnasium-based task, fused into one batched TorchRL env.
+    """``num_envs`` randomized simulators of a task, fused into one batched TorchRL env.
 
     Equivalent to ``make_env(task, regime, num_envs, backend="serial")``: physics drawn at every (partial)
     reset with :func:`~torchrl_cadm.envs.randomize.sample_parameters` from each simulator's own seeded
@@ -47,14 +48,15 @@ class FusedTaskEnv(EnvBase):
 
     ``set_seed(s)`` seeds simulator ``i`` with the ``i``-th seed of TorchRL's seed chain, as ``SerialEnv``
     does: the same seed gives the same parameter sequences and initial states as the serial backend.
-    dm_control tasks (no gymnasium simulator) are not supported (:meth:`supports`); use ``backend="serial"``.
+    Tasks built on gymnasium simulators and the dm_control suite tasks are supported (:meth:`supports`).
 
     The simulators are stepped by the batched stepper of their family (:mod:`torchrl_cadm.envs.steppers`:
     MuJoCo envs through their ``MjData`` with batched observations and rewards, classic-control envs with one
-    numpy step for all), or one by one through their gymnasium ``step`` for any other env class.
+    numpy step for all, dm_control suite envs directly), or one by one through their gymnasium ``step`` for any
+    other env class.
 
     Args:
-        task: a :class:`~torchrl_cadm.envs.Task` (built on a gymnasium env) or its name.
+        task: a :class:`~torchrl_cadm.envs.Task` (built on a gymnasium env, or a dm_control task) or its name.
         regime: ``"train"``, ``"moderate"``, ``"extreme"`` or a custom list of corners.
         num_envs: number of simulators (batch size ``[num_envs]``).
         device: device of the outputs (the simulators run on the CPU).
@@ -69,7 +71,7 @@ class FusedTaskEnv(EnvBase):
         num_unstable: how many env steps the instability guard has truncated.
 
     Raises:
-        ValueError: unknown task or regime, a task without a gymnasium simulator, bad ``num_envs`` /
+        ValueError: unknown task or regime, a task :meth:`supports` refuses, bad ``num_envs`` /
             ``history_length``, ``corners_per_env`` not of length ``num_envs``.
 
     Example:
@@ -85,8 +87,8 @@ class FusedTaskEnv(EnvBase):
         task = get_task(task)
         if not self.supports(task):
             raise ValueError(
-                f"backend 'fused' needs a task built on a gymnasium simulator; {task.name!r} is not "
-                "(dm_control tasks): use backend 'serial' or 'parallel'"
+                f"backend 'fused' needs a task built on a gymnasium simulator or a dm_control suite task; "
+                f"{task.name!r} is neither: use backend 'serial' or 'parallel'"
             )
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -114,6 +116,7 @@ class FusedTaskEnv(EnvBase):
         self._handles = [task.make_base_env() for _ in range(num_envs)]
         self._sims = [task.gym_env(handle) for handle in self._handles]
         self._stepper = make_stepper(task, self._handles, self._sims)
+        self._reset_sim = getattr(self._stepper, "reset_sim", None) or (lambda i: self._sims[i].reset()[0])
         self._last_obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)  # the guard's last finite obs
         # emitted tensors and the step's arrays (a plain dict: Module attribute assignment is slow on the hot path)
         self._cache: dict = {}
@@ -123,13 +126,17 @@ class FusedTaskEnv(EnvBase):
 
     @staticmethod
     def supports(task: Task | str) -> bool:
-        """Whether the task can be fused: it is built on a gymnasium simulator (``task.gym_id`` is not ``None``).
+        """Whether the task can be fused: it is built on a gymnasium simulator (``task.gym_id`` is not ``None``)
+        or is a dm_control suite task (:class:`~torchrl_cadm.envs.dmc.DMCTask`).
 
         Example:
             >>> FusedTaskEnv.supports("halfcheetah"), FusedTaskEnv.supports("dmc_cheetah_run")
-            (True, False)
+            (True, True)
         """
-        return get_task(task).gym_id is not None
+        from torchrl_cadm.envs.dmc import DMCTask
+
+        task = get_task(task)
+        return task.gym_id is not None or isinstance(task, DMCTask)
 
     @property
     def handles(self) -> tuple:
@@ -220,7 +227,7 @@ class FusedTaskEnv(EnvBase):
             task.set_physics(handle, params)
             for name, value in params.items():
                 physics[name][i] = value
-            obs[j] = self._sims[i].reset()[0]
+            obs[j] = self._reset_sim(i)
         self._stepper.after_reset(rows)
         self._cache["physics"] = None
         if not np.isfinite(obs).all():

@@ -2,7 +2,8 @@
 
 Every stepper has ``step(commands) -> (obs [n, obs_dim] float32, reward [n], terminated [n], truncated [n],
 unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for each simulator) and
-``after_reset(rows)``, called after the simulators ``rows`` were reset one by one. ``commands`` are the agent's
+``after_reset(rows)``, called after the simulators ``rows`` were reset one by one; a stepper may define
+``reset_sim(i) -> obs`` when its simulators are not gymnasium envs (dm_control). ``commands`` are the agent's
 actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
 stepper of the simulators' family when there is one (:class:`~torchrl_cadm.envs.mujoco.batch_step.MujocoBatchStepper`,
 or :class:`BatchedSimStepper` for :class:`BatchSteppedEnv` classes such as the classic-control envs), else
@@ -143,10 +144,15 @@ def make_stepper(task: Task, handles, sims):
         handles: the simulators' TorchRL wrappers.
         sims: the gymnasium envs inside ``handles`` (as ``task.gym_env(handle)``).
     """
+    from torchrl_cadm.envs.dmc import DMCTask
     from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
     from torchrl_cadm.envs.mujoco_tasks import MujocoTask
 
-    if isinstance(task, MujocoTask) and MujocoBatchStepper.supports(sims):
+    if isinstance(task, DMCTask):
+        from torchrl_cadm.envs.dmc_step import DMCLoopStepper
+
+        stepper, own_unstable = DMCLoopStepper(handles), MujocoTask.unstable
+    elif isinstance(task, MujocoTask) and MujocoBatchStepper.supports(sims):
         stepper, own_unstable = MujocoBatchStepper(sims), MujocoTask.unstable
     elif BatchedSimStepper.supports(sims):
         stepper, own_unstable = BatchedSimStepper(sims), Task.unstable

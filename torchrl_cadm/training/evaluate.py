@@ -38,9 +38,9 @@ def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, 
                   device: str | torch.device = "cpu") -> tuple[EnvBase, list[tuple[str, int, dict]]]:
     """A batched env with ``episodes_per_corner`` sub-envs pinned to each corner of each regime.
 
-    Gymnasium-based tasks get a :class:`~torchrl_cadm.envs.FusedTaskEnv` with one corner per sub-env
-    (``corners_per_env``), dm_control tasks a ``SerialEnv`` of ``make_single_env`` (one corner each) under the
-    history and step-counting transforms; both draw the same physics for the same seed.
+    Tasks the fused backend supports (all registered ones) get a :class:`~torchrl_cadm.envs.FusedTaskEnv` with
+    one corner per sub-env (``corners_per_env``), others a ``SerialEnv`` of ``make_single_env`` (one corner each)
+    under the history and step-counting transforms; both draw the same physics for the same seed.
 
     Args:
         task: the task.

@@ -48,10 +48,13 @@ class DMCLoopStepper:
         for i, handle in enumerate(self.handles):
             suite = handle._env
             physics = suite.physics
-            physics.data.warning.number[:] = 0
+            data = physics.data.ptr  # the raw MjData (cheaper views than dm_control's wrappers)
+            data.warning.number[:] = 0
             with physics.suppress_physics_errors():
                 time_step = suite.step(commands[i])
-            handle.last_step_warned = bool(physics.data.warning.number.any())
+            data = physics.data.ptr
+            warned = bool(data.warning.number.any())
+            vars(handle)["last_step_warned"] = warned  # a plain attribute: skip nn.Module.__setattr__
             obs[i] = self._flat(time_step.observation)
             reward[i] = time_step.reward
             if time_step.step_type == StepType.LAST:
@@ -59,13 +62,13 @@ class DMCLoopStepper:
                     truncated[i] = True
                 else:
                     terminated[i] = True
-            unstable[i] = handle.last_step_warned or not handle.state_is_finite()
+            unstable[i] = warned or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
         return obs, reward, terminated, truncated, unstable
 
     def reset_sim(self, i: int) -> np.ndarray:
         """Reset simulator ``i`` (as ``FlatDMControlEnv.reset``) and return its flat observation."""
         handle = self.handles[i]
-        handle.last_step_warned = False
+        vars(handle)["last_step_warned"] = False
         return self._flat(handle._env.reset().observation)
 
     def after_reset(self, rows: list[int]) -> None:

@@ -1,31 +1,31 @@
-"""Steps per second of each task: the full ``make_env`` stack against the bare simulators, in one run.
+"""Steps per second of each task: ``make_env`` (randomization, history, step counting) against the bare simulator.
 
-For every task four variants step the same precomputed random actions (resetting at the end of each
-episode), interleaved over ``--repeats`` rounds so that machine noise hits them alike; each variant's
-median wall time is reported (and the minimum, the least disturbed round, under ``min_us_per_env_step``):
+For every task these variants step the same precomputed random actions (resetting at the end of each episode),
+interleaved over ``--repeats`` rounds so that machine noise hits them alike; times are medians over the rounds
+(``min_us_per_env_step``: the least disturbed round), and every ``*overhead`` is the median over the rounds of
+the per-round time ratio (variant / ``bare``, per env step) minus 1:
 
-* ``bare``       -- the bare gymnasium env (``task.make_gym_env()``; dm_control: the suite env) in a Python loop;
-* ``torchrl``    -- the bare TorchRL env (``task.make_base_env()``, i.e. ``GymWrapper`` / ``DMControlEnv``);
-* ``single``     -- ``make_single_env``: + ``RandomizePhysics`` + ``InstabilityGuard``;
-* ``make_env``   -- ``make_env(num_envs=1)``: + ``SerialEnv`` + ``TransitionHistory(10)`` + ``StepCounter``
-  + ``InitTracker``;
-* ``batched``    -- ``make_env(num_envs=--batch)`` stepping ``steps / batch`` batched steps (the per-batch costs
-  of history and step counting are shared), reported as env steps per second;
-* ``fused`` / ``fused_batched`` -- the same two with ``backend="fused"`` (:class:`~torchrl_cadm.envs.FusedTaskEnv`:
-  the whole stack in one hand-written batched step; gymnasium-based tasks only, ``null`` for dm_control).
+* ``bare``           -- the bare simulator as users step it: the gymnasium env (``task.make_gym_env()``; dm_control:
+  the suite env) in a Python loop;
+* ``bare_batched``   -- ``--batch`` bare simulators stepped in turn in one loop (many simulators step slower than
+  one: cache effects that ``bare`` hides);
+* ``torchrl``        -- the bare TorchRL env (``task.make_base_env()``: ``GymWrapper`` / ``DMControlEnv``);
+* ``single``         -- ``make_single_env``: + ``RandomizePhysics`` + ``InstabilityGuard``;
+* ``serial`` / ``serial_batched`` -- ``make_env(backend="serial")`` with 1 / ``--batch`` envs (``SerialEnv`` +
+  ``TransitionHistory(10)`` + ``StepCounter`` + ``InitTracker``);
+* ``fused`` / ``fused_batched`` -- the same with ``backend="fused"`` (:class:`~torchrl_cadm.envs.FusedTaskEnv`).
 
-* ``bare_batched`` -- ``--batch`` bare simulators stepped in turn in one Python loop (the floor for any batched
-  env: many simulators step slower than one, cache effects that the single ``bare`` loop hides).
+**The headline fields ``steps_per_s`` and ``overhead`` are those of ``make_env``'s default backend
+(``default_backend``, see :func:`~torchrl_cadm.envs.default_backend`) at ``--batch`` envs (``batch``, default 10:
+the paper's 10 parallel rollouts)**, in env steps per second; the one-env numbers are the extra ``n1_*`` fields
+and every backend's numbers are in ``<variant>_steps_per_s`` / ``<variant>_overhead``.
 
-``steps_per_s`` and ``overhead`` are those of ``make_env``'s default backend (``default_backend``); the other
-backends' numbers are extra fields (``fused_*``, ``*_overhead`` per env step against ``bare``).
-
-TorchRL envs are stepped with ``step_and_maybe_reset`` (the collectors' path). One JSON line per task is
-printed (``task``, ``steps_per_s``, ``bare_steps_per_s``, ``overhead`` = time ratio - 1, plus the
-intermediate variants) and everything is written to ``benchmarks/results/env_speed.json`` with run metadata.
+TorchRL envs are stepped with ``step_and_maybe_reset`` (the collectors' path). One JSON line per task is printed
+(``task``, ``steps_per_s``, ``bare_steps_per_s``, ``overhead``, ...) and everything is written to
+``benchmarks/results/env_speed.json`` with run metadata (command, commit, date, machine, wall time).
 
 Usage:
-    python benchmarks/env_speed.py [--steps 2000] [--repeats 3] [--batch 10] [--tasks halfcheetah ant ...] [--profile]
+    python benchmarks/env_speed.py [--steps 2000] [--repeats 5] [--batch 10] [--tasks halfcheetah ant ...] [--profile]
 """
 
 from __future__ import annotations
@@ -48,9 +48,11 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _meta import run_metadata  # noqa: E402
 
-from torchrl_cadm.envs import get_task, make_env, make_single_env  # noqa: E402
+from torchrl_cadm.envs import default_backend, get_task, make_env, make_single_env  # noqa: E402
 
-DEFAULT_TASKS = ["halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid", "dmc_cheetah_run", "dmc_walker_walk"]
+DEFAULT_TASKS = ["cartpole", "pendulum", "halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid",
+                 "dmc_cheetah_run", "dmc_walker_walk"]
+BACKENDS = ("serial", "fused")
 
 
 def _bare_env(task, seed: int):
@@ -138,68 +140,60 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
     if task.discrete:
         actions = actions.argmax(-1)
     episode = task.episode_length
-    batched_actions = t_actions[: steps // batch * batch].view(-1, batch, task.action_dim)
+    batched_steps = steps // batch * batch
+    batched_actions = t_actions[:batched_steps].view(-1, batch, task.action_dim)
     runners = {
         "bare": _bare_runner(task, actions, episode),
-        "bare_batched": _bare_batched_runner(task, actions[: steps // batch * batch].reshape(
-            -1, batch, *actions.shape[1:]), episode),
+        "bare_batched": _bare_batched_runner(task, actions[:batched_steps].reshape(-1, batch, *actions.shape[1:]),
+                                             episode),
         "torchrl": _torchrl_runner(task.make_base_env(), t_actions),
         "single": _torchrl_runner(make_single_env(task, "train"), t_actions),
-        "make_env": _torchrl_runner(make_env(task, "train", num_envs=1, seed=0), t_actions[:, None]),
-        "batched": _torchrl_runner(make_env(task, "train", num_envs=batch, seed=0), batched_actions),
     }
-    fused = task.gym_id is not None
-    if fused:
-        runners["fused"] = _torchrl_runner(make_env(task, "train", num_envs=1, seed=0, backend="fused"),
+    for backend in BACKENDS:
+        runners[backend] = _torchrl_runner(make_env(task, "train", num_envs=1, seed=0, backend=backend),
                                            t_actions[:, None])
-        runners["fused_batched"] = _torchrl_runner(
-            make_env(task, "train", num_envs=batch, seed=0, backend="fused"), batched_actions)
+        runners[f"{backend}_batched"] = _torchrl_runner(
+            make_env(task, "train", num_envs=batch, seed=0, backend=backend), batched_actions)
     for run in runners.values():  # warm-up
         _time(run)
     times = {k: [] for k in runners}
     for _ in range(repeats):
         for key, run in runners.items():
             times[key].append(_time(run))
-    med = {k: statistics.median(v) for k, v in times.items()}
-    env_steps = {k: steps // batch * batch if k.endswith("batched") else steps for k in runners}
-    per_step = {k: med[k] / env_steps[k] for k in runners}
+    env_steps = {k: batched_steps if k.endswith("batched") else steps for k in runners}
+    per_step = {k: statistics.median(v) / env_steps[k] for k, v in times.items()}
 
-    def vs_bare_batched(key):
-        return round(per_step[key] / per_step["bare_batched"] - 1.0, 3) if key in per_step else None
-
-    def overhead(key):
-        return round(per_step[key] / per_step["bare"] - 1.0, 3) if key in per_step else None
+    def ratio(key, base="bare"):  # median over the rounds of the paired per-env-step time ratio, minus 1
+        rounds = [(t / env_steps[key]) / (b / env_steps[base]) for t, b in zip(times[key], times[base])]
+        return round(statistics.median(rounds) - 1.0, 3)
 
     def rate(key):
-        return round(1.0 / per_step[key], 1) if key in per_step else None
+        return round(1.0 / per_step[key], 1)
 
+    default = default_backend(task)
     out = {
         "task": name,
-        "steps_per_s": round(steps / med["make_env"], 1),
-        "bare_steps_per_s": round(steps / med["bare"], 1),
-        "overhead": round(med["make_env"] / med["bare"] - 1.0, 3),
-        "torchrl_bare_steps_per_s": round(steps / med["torchrl"], 1),
-        "overhead_vs_torchrl_bare": round(med["make_env"] / med["torchrl"] - 1.0, 3),
-        "single_env_steps_per_s": round(steps / med["single"], 1),
-        f"batched_{batch}_env_steps_per_s": rate("batched"),
-        "default_backend": "serial",
-        f"batched_{batch}_overhead": overhead("batched"),
-        "fused_steps_per_s": rate("fused"),
-        "fused_overhead": overhead("fused"),
-        f"fused_batched_{batch}_env_steps_per_s": rate("fused_batched"),
-        f"fused_batched_{batch}_overhead": overhead("fused_batched"),
-        f"bare_batched_{batch}_steps_per_s": rate("bare_batched"),
-        f"batched_{batch}_overhead_vs_bare_batched": vs_bare_batched("batched"),
-        f"fused_batched_{batch}_overhead_vs_bare_batched": vs_bare_batched("fused_batched"),
-        "us_per_env_step": {k: round(1e6 * v, 1) for k, v in per_step.items()},
-        "min_us_per_env_step": {k: round(1e6 * min(v) / env_steps[k], 1) for k, v in times.items()},
-        "steps": steps,
-        "repeats": repeats,
+        "default_backend": default,
+        "batch": batch,
+        "steps_per_s": rate(f"{default}_batched"),
+        "bare_steps_per_s": rate("bare"),
+        "overhead": ratio(f"{default}_batched"),
+        "overhead_vs_bare_batched": ratio(f"{default}_batched", "bare_batched"),
+        "n1_steps_per_s": rate(default),
+        "n1_overhead": ratio(default),
+        "bare_batched_steps_per_s": rate("bare_batched"),
+        "torchrl_bare_steps_per_s": rate("torchrl"),
+        "single_env_steps_per_s": rate("single"),
     }
+    for key in ("serial", "serial_batched", "fused", "fused_batched"):
+        out[f"{key}_steps_per_s"] = rate(key)
+        out[f"{key}_overhead"] = ratio(key)
+    out["us_per_env_step"] = {k: round(1e6 * v, 1) for k, v in per_step.items()}
+    out["min_us_per_env_step"] = {k: round(1e6 * min(v) / env_steps[k], 1) for k, v in times.items()}
+    out["steps"], out["repeats"] = steps, repeats
     if profile:
-        out["profile_make_env"] = _profile(runners["make_env"])
-        if fused:
-            out["profile_fused"] = _profile(runners["fused"])
+        out["profile_default_batched"] = _profile(runners[f"{default}_batched"])
+        out["profile_default_n1"] = _profile(runners[default])
     return out
 
 
@@ -218,10 +212,11 @@ def _profile(run, top: int = 15) -> list[str]:
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
     parser.add_argument("--batch", type=int, default=10, help="num_envs of the batched variant")
-    parser.add_argument("--profile", action="store_true", help="add a cProfile top list of the make_env loop")
+    parser.add_argument("--profile", action="store_true",
+                        help="add cProfile top lists of the default backend's loops (--batch envs and 1 env)")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "env_speed.json"))
     args = parser.parse_args(argv)
     for name in args.tasks:

@@ -19,6 +19,7 @@ Usage::
     python benchmarks/planner_speed.py                      # full size, CPU, writes results/planner_speed.json
     python benchmarks/planner_speed.py --quick --out ''     # fewer candidates, print only
     python benchmarks/planner_speed.py --device cuda
+    python benchmarks/planner_speed.py --compile            # + CEMPlanner(compile=True)
 """
 
 from __future__ import annotations
@@ -123,6 +124,11 @@ def bench_config(name, spec, args, device):
     td = start_td(b, task.obs_dim, ctx_shape, device, gen=gen)
     floor = floor_fn(model, b, n, p, h, iters, device, gen)
     fns = {"ours": lambda: planner(td.clone()), "floor": floor}
+    compiled = None
+    if args.compile:
+        compiled = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k,
+                              num_particles=p, warm_start=False, seed=0, compile=True)
+        fns["compiled"] = lambda: compiled(td.clone())
     if not args.no_stock:
         # stock CEM at B=1 (its usual use), with ours and the floor at B=1 for the same work
         td1 = td[:1].clone()
@@ -134,6 +140,12 @@ def bench_config(name, spec, args, device):
         fns["ours_b1"] = lambda: planner(td1.clone())
         fns["stock_b1"] = lambda: torch_no_grad(stock, std1.clone())
         fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, device, gen)
+        if compiled is not None:
+            fns["compiled_b1"] = lambda: compiled(td1.clone())
+    compile_s = {}
+    for key in ("compiled", "compiled_b1"):  # the first call of each shape compiles: timed apart
+        if key in fns:
+            compile_s[key] = round(timed(fns[key], device), 1)
     rounds = round_times(fns, args.repeats, device)
     t = {k: statistics.median(v) for k, v in rounds.items()}
     rows = b * n * p * h * iters
@@ -155,6 +167,14 @@ def bench_config(name, spec, args, device):
             "ratio_to_floor_b1": paired_ratio(rounds, "ours_b1", "floor_b1"),
             "speedup_vs_torchrl": paired_ratio(rounds, "stock_b1", "ours_b1"),
         })
+    if "compiled" in t:
+        out.update({"compiled_ms_per_plan": round(1e3 * t["compiled"], 2),
+                    "compiled_ratio_to_floor": paired_ratio(rounds, "compiled", "floor"),
+                    "compile_s": compile_s["compiled"]})
+    if "compiled_b1" in t:
+        out.update({"compiled_ms_per_plan_b1": round(1e3 * t["compiled_b1"], 2),
+                    "compiled_ratio_to_floor_b1": paired_ratio(rounds, "compiled_b1", "floor_b1"),
+                    "compiled_speedup_vs_torchrl": paired_ratio(rounds, "stock_b1", "compiled_b1")})
     return out
 
 
@@ -178,6 +198,8 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--quick", action="store_true", help="50 candidates, 10 elites, 3 repeats")
     parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's stock CEMPlanner")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time CEMPlanner(compile=True) (torch.compile-d trajectory; compile time apart)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                                       "planner_speed.json"), help="results file ('' for none)")
     args = parser.parse_args(argv)

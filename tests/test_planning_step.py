@@ -82,10 +82,10 @@ def test_planning_step_calls_a_general_postproc():
     task = _OddPostprocTask()
     model = _fitted(CaDMWorldModel(task, hidden=(8,)))
     step = model.planning_step(None, sample=False)
-    assert step._keep is None
+    assert step.params(5).keep is None
     obs, act = torch.randn(1, 5, 3), torch.rand(1, 5, 1)
     torch.testing.assert_close(step(obs, act), model.predict(obs, act, sample=False), rtol=1e-5, atol=1e-5)
-    assert model.planning_step(None)._keep is None
+    assert model.planning_step(None).params(5).keep is None
 
 
 def test_planning_step_needs_the_context_and_the_right_env_count():
@@ -128,3 +128,16 @@ def test_fast_rollout_equals_stepwise_rollout(task, e, prob, ctx_dim, sample):
     torch.testing.assert_close(fast, slow, rtol=1e-4, atol=1e-4)
     if task == "cartpole":  # the done mask was exercised: some trajectories end before the horizon
         assert (slow < h - 0.5).any()
+
+
+def test_compiled_rollout_equals_eager():
+    """``compile=True`` (one ``torch.compile``-d trajectory per shape) gives the eager returns."""
+    model = _fitted(CaDMWorldModel("halfcheetah", context_dim=3, ensemble_size=2, probabilistic=True, hidden=(8,)))
+    t = model.task
+    gen = torch.Generator().manual_seed(6)
+    obs, acts = torch.randn(2, t.obs_dim, generator=gen), torch.rand(2, 4, 3, t.action_dim, generator=gen)
+    ctx = member_context(torch.randn(2, 2, 3, generator=gen), 2, 2)
+    kwargs = dict(num_particles=4, sample=False)
+    eager = imagined_returns(model, t, obs, acts, ctx, **kwargs)
+    compiled = imagined_returns(model, t, obs, acts, ctx, compile=True, **kwargs)
+    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)

@@ -18,10 +18,12 @@ with the same RNG state it draws the same noise.
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import torch
 import torch.nn.functional as F
 
-__all__ = ["PlanningStep"]
+__all__ = ["PlanningStep", "folded_step"]
 
 
 def _postproc_keep(task, dim: int, like: torch.Tensor) -> torch.Tensor | None:
@@ -81,12 +83,7 @@ class PlanningStep:
     def __init__(self, model, context: torch.Tensor | None, sample: bool = True):
         net = model.net
         first, last = net.layers[0], net.layers[-1]
-        e = model.ensemble_size
-        self.ensemble_size = e
-        self.task = model.task
-        self.activation = net._activation_ if net._activation_ is not None else net.activation
-        self.probabilistic, self.sample = model.probabilistic, bool(sample)
-        self.target_dim = model.target_dim
+        e, t = model.ensemble_size, model.target_dim
         with torch.no_grad():
             pre, act = model.proc_obs_dim, model.action_dim
             s_obs, m_obs = _scale_shift(model.obs_normalizer)
@@ -94,8 +91,7 @@ class PlanningStep:
             w = first.weight.detach()
             w_obs, w_act = w[:, :pre] / s_obs[:, None], w[:, pre : pre + act] / s_act[:, None]
             self._w_in = torch.cat([w_obs, w_act], 1)  # [E, pre + act, H]
-            shift = first.bias.detach() - (m_obs @ w_obs + m_act @ w_act).unsqueeze(1)  # [E, 1, H]
-            self._bias_in = shift
+            self._bias_in = first.bias.detach() - (m_obs @ w_obs + m_act @ w_act).unsqueeze(1)  # [E, 1, H]
             if model.context_dim:
                 if context is None:
                     raise ValueError(f"this model takes a context of width {model.context_dim}; got context=None")
@@ -103,63 +99,106 @@ class PlanningStep:
                 if ctx.shape[0] not in (1, e):
                     raise ValueError(f"context must be member-leading [E or 1, B, ..., ctx] with E={e}, "
                                      f"got {tuple(context.shape)}")
-                self._bias_in = shift + torch.matmul(ctx, w[:, pre + act :])  # [E, B, H]
-            self._hidden = [(layer.weight.detach(), layer.bias.detach()) for layer in net.layers[1:-1]]
+                self._bias_in = self._bias_in + torch.matmul(ctx, w[:, pre + act :])  # [E, B, H]
             s_t, m_t = _scale_shift(model.target_normalizer)
-            t = self.target_dim
             w_l, b_l = last.weight.detach(), last.bias.detach()
             w_mean, b_mean = w_l[..., :t] * s_t, b_l[..., :t] * s_t + m_t
-            if self.probabilistic:
-                self._w_out = torch.cat([w_mean, w_l[..., t:]], -1)
-                self._b_out = torch.cat([b_mean, b_l[..., t:]], -1)
-                self._max_logvar, self._min_logvar = model.max_logvar.detach(), model.min_logvar.detach()
-                self._log_scale = 2.0 * s_t.log()  # noise in raw units: exp((logvar + 2 log s) / 2)
-            else:
-                self._w_out, self._b_out = w_mean, b_mean
-            self._keep = _postproc_keep(self.task, model.obs_dim, w_l) if t == model.obs_dim else None
-        self._batch = None  # B, known from the context or from the first call
-        self._last_shapes, self._shape = None, None
-        self._w_in_per_env = None
+            probabilistic = model.probabilistic
+            keep = _postproc_keep(model.task, model.obs_dim, w_l) if t == model.obs_dim else None
+            self._rest = dict(
+                hidden=tuple((layer.weight.detach(), layer.bias.detach()) for layer in net.layers[1:-1]),
+                w_out=torch.cat([w_mean, w_l[..., t:]], -1) if probabilistic else w_mean,
+                b_out=torch.cat([b_mean, b_l[..., t:]], -1) if probabilistic else b_mean,
+                keep=keep,
+                max_logvar=model.max_logvar.detach() if probabilistic else None,
+                min_logvar=model.min_logvar.detach() if probabilistic else None,
+                # noise in raw units: exp((logvar + 2 log s) / 2)
+                log_scale=2.0 * s_t.log() if probabilistic else None,
+            )
+        self.spec = StepSpec(
+            task=model.task, ensemble_size=e, target_dim=t, probabilistic=probabilistic, sample=bool(sample),
+            activation=net._activation_ if net._activation_ is not None else net.activation,
+        )
+        self._params: StepParams | None = None
+        if self._bias_in.shape[1] > 1:  # B known from the context
+            self.params(self._bias_in.shape[1])
 
-    def _first_layer_weights(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Weights ``[E * B, in, H]`` and bias ``[E * B, 1, H]`` of the first layer, built once per plan."""
-        if self._batch != batch:
-            e, (_, i, h) = self.ensemble_size, self._w_in.shape
-            bias = self._bias_in.expand(e, batch, h) if self._bias_in.shape[1] in (1, batch) else None
-            if bias is None:
+    def params(self, batch: int) -> "StepParams":
+        """The step's tensors for ``batch`` envs (the first layer laid out per (member, env) once)."""
+        if self._params is None or self._params.bias_in.shape[0] != self.spec.ensemble_size * batch:
+            e, (_, i, h) = self.spec.ensemble_size, self._w_in.shape
+            if self._bias_in.shape[1] not in (1, batch):
                 raise ValueError(f"the context has {self._bias_in.shape[1]} envs but the input has {batch}")
-            self._w_in_per_env = self._w_in[:, None].expand(e, batch, i, h).reshape(e * batch, i, h)
-            self._bias_per_env = bias.reshape(e * batch, 1, h)
-            self._batch = batch
-        return self._w_in_per_env, self._bias_per_env
+            self._params = StepParams(
+                w_in=self._w_in[:, None].expand(e, batch, i, h).reshape(e * batch, i, h),
+                bias_in=self._bias_in.expand(e, batch, h).reshape(e * batch, 1, h),
+                **self._rest,
+            )
+        return self._params
 
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        # no no_grad() wrapper here (it costs more per call than a small step's elementwise work): the weights are
+        # no no_grad() wrapper (it costs more per call than a small step's elementwise work): the weights are
         # detached, and the planners call it under no_grad
-        e = self.ensemble_size
-        key = (obs.shape, action.shape)
-        if key != self._last_shapes:  # torch.broadcast_shapes costs more than a small step's matmul
-            self._shape = (e, *torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1])[1:])
-            self._last_shapes = key
-        shape = self._shape
-        x = torch.cat([self.task.obs_preproc(obs).expand(*shape, -1), action.expand(*shape, -1)], -1)
-        w_in, b_in = self._first_layer_weights(shape[1])
-        h = torch.baddbmm(b_in, x.reshape(e * shape[1], -1, x.shape[-1]), w_in)
-        h = h.reshape(e, -1, h.shape[-1])
-        for weight, bias in self._hidden:
-            h = torch.baddbmm(bias, self.activation(h), weight)
-        out = torch.baddbmm(self._b_out, self.activation(h), self._w_out)
-        out = out.reshape(*shape, out.shape[-1])
-        if self.probabilistic:
-            t = self.target_dim
-            mean, raw_logvar = out[..., :t], out[..., t:]
-            if self.sample:
-                logvar = self._max_logvar - F.softplus(self._max_logvar - raw_logvar)
-                logvar = self._min_logvar + F.softplus(logvar - self._min_logvar)
-                noise_std = torch.exp(0.5 * (logvar + self._log_scale))
-                out = torch.addcmul(mean, torch.randn_like(mean), noise_std)
-            else:
-                out = mean
-        if self._keep is not None:
-            return torch.addcmul(out, obs, self._keep)
-        return self.task.obs_postproc(obs, out)
+        return folded_step(self.spec, self.params(obs.shape[1]), obs, action)
+
+
+class StepSpec(NamedTuple):
+    """The static (non-tensor) part of a :class:`PlanningStep`."""
+
+    task: object
+    ensemble_size: int
+    target_dim: int
+    probabilistic: bool
+    sample: bool
+    activation: Callable[[torch.Tensor], torch.Tensor]
+
+
+class StepParams(NamedTuple):
+    """The tensors of a :class:`PlanningStep` (``w_in [E * B, in, H]``, ``bias_in [E * B, 1, H]``, ...)."""
+
+    w_in: torch.Tensor
+    bias_in: torch.Tensor
+    hidden: tuple
+    w_out: torch.Tensor
+    b_out: torch.Tensor
+    keep: torch.Tensor | None
+    max_logvar: torch.Tensor | None
+    min_logvar: torch.Tensor | None
+    log_scale: torch.Tensor | None
+
+
+def folded_step(spec: StepSpec, params: StepParams, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """One step of a :class:`PlanningStep` as a pure function of its spec and tensors (``torch.compile``-able).
+
+    Args:
+        spec, params: from a :class:`PlanningStep` (``step.spec``, ``step.params(B)``).
+        obs: ``[E|1, B, *rows, obs_dim]``; action: ``[E|1, B, *rows, act_dim]`` (broadcastable views are fine).
+
+    Returns:
+        ``[E, B, *rows, obs_dim]``.
+    """
+    e = spec.ensemble_size
+    if obs.dim() == action.dim():  # cheaper than torch.broadcast_shapes on this hot path
+        shape = (e, *(max(i, j) for i, j in zip(obs.shape[1:-1], action.shape[1:-1])))
+    else:
+        shape = (e, *torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1])[1:])
+    x = torch.cat([spec.task.obs_preproc(obs).expand(*shape, -1), action.expand(*shape, -1)], -1)
+    h = torch.baddbmm(params.bias_in, x.reshape(params.w_in.shape[0], -1, x.shape[-1]), params.w_in)
+    h = h.reshape(e, -1, h.shape[-1])
+    for weight, bias in params.hidden:
+        h = torch.baddbmm(bias, spec.activation(h), weight)
+    out = torch.baddbmm(params.b_out, spec.activation(h), params.w_out)
+    out = out.reshape(*shape, out.shape[-1])
+    if spec.probabilistic:
+        t = spec.target_dim
+        mean, raw_logvar = out[..., :t], out[..., t:]
+        if spec.sample:
+            logvar = params.max_logvar - F.softplus(params.max_logvar - raw_logvar)
+            logvar = params.min_logvar + F.softplus(logvar - params.min_logvar)
+            noise_std = torch.exp(0.5 * (logvar + params.log_scale))
+            out = torch.addcmul(mean, torch.randn_like(mean), noise_std)
+        else:
+            out = mean
+    if params.keep is not None:
+        return torch.addcmul(out, obs, params.keep)
+    return spec.task.obs_postproc(obs, out)

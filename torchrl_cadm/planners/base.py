@@ -30,6 +30,9 @@ class ShootingPlannerBase(MPCPlannerBase):
         seed: seed of the planner's own RNG (``None``: torch's global RNG).
         batch_invariant_noise: draw env row ``r``'s noise from its own stream seeded ``seed + r``, so
             planning env ``r`` alone (with seed ``seed + r``) gives the same plan as row ``r`` of a batch.
+        compile: ``torch.compile`` the imagined trajectory (models with ``planning_step``, TS-inf): the
+            per-op overhead of the horizon loop goes; every new (envs, candidates) shape compiles once (tens of
+            seconds on a CPU), so it pays off in long runs. Needs a working C++ compiler on CPU.
         is_init_key / step_count_key: episode-start flags (``is_init`` True or step count 0) reset
             the warm start of those envs.
         action_key: where the action is written.
@@ -37,8 +40,8 @@ class ShootingPlannerBase(MPCPlannerBase):
 
     def __init__(self, env, planning_horizon: int = 30, num_candidates: int = 200, *, num_particles: int = 1,
                  propagation: str = "ts_inf", sample: bool = True, seed: int | None = None,
-                 batch_invariant_noise: bool = False, is_init_key="is_init", step_count_key="step_count",
-                 action_key="action"):
+                 batch_invariant_noise: bool = False, compile: bool = False, is_init_key="is_init",
+                 step_count_key="step_count", action_key="action"):
         super().__init__(env, action_key=action_key)
         if planning_horizon < 1 or num_candidates < 1:
             raise ValueError("planning_horizon and num_candidates must be >= 1")
@@ -63,6 +66,7 @@ class ShootingPlannerBase(MPCPlannerBase):
         self._unit_bounds = bool((low == -1).all() and (high == 1).all())  # to_action is the identity
         self.batch_invariant_noise = batch_invariant_noise
         self._plan_steps = None
+        self.compile = bool(compile)
         self.manual_seed(seed)
 
     # ------------------------------------------------------------------ RNG
@@ -109,7 +113,7 @@ class ShootingPlannerBase(MPCPlannerBase):
             step = self._plan_steps[key][1]
         return imagined_returns(self.model, self.task, obs, actions, context, num_particles=self.num_particles,
                                 propagation=self.propagation, sample=self.sample, generator=self.generator,
-                                step=step)
+                                step=step, compile=self.compile)
 
     # ------------------------------------------------------------------ TensorDict boundary
     def _episode_start(self, td: TensorDictBase, batch: int) -> torch.Tensor | None:

@@ -18,8 +18,11 @@ and non-finite returns rank last.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
+from torchrl_cadm.modules.planning_step import folded_step
 from torchrl_cadm.planners import model_api
 
 __all__ = ["PROPAGATIONS", "member_context", "particle_layout", "imagined_returns"]
@@ -104,6 +107,7 @@ def imagined_returns(
     sample: bool = True,
     generator: torch.Generator | None = None,
     step=None,
+    compile: bool = False,
 ) -> torch.Tensor:
     """Particle-mean returns of candidate action sequences under ``model``.
 
@@ -119,6 +123,10 @@ def imagined_returns(
         generator: RNG for the TS-1 re-draws.
         step: ``model.planning_step(context, sample)`` built for this very ``context`` and ``sample`` (a planner
             builds it once per plan and passes it to every iteration); ``None``: built here when the model has it.
+        compile: run the whole imagined trajectory of a :class:`~torchrl_cadm.modules.planning_step.PlanningStep`
+            as one ``torch.compile``-d function (the per-op overhead of the horizon loop goes; each new shape
+            compiles once, tens of seconds on a CPU; sampled noise comes from the compiled RNG, not torch's eager
+            stream).
 
     Returns:
         ``[B, N]`` returns (mean over particles); ``-inf`` where non-finite.
@@ -148,7 +156,10 @@ def imagined_returns(
     if model_state is None and (propagation == "ts_inf" or e == 1):
         fast_step = step if step is not None else model_api.planning_step(model, context, sample=sample)
         if fast_step is not None:
-            total = _returns_of_trajectory(fast_step, task, state_obs, steps)
+            if compile and hasattr(fast_step, "spec"):
+                total = _compiled_folded_returns()(fast_step.spec, fast_step.params(b), state_obs, steps)
+            else:
+                total = _returns_of_trajectory(fast_step, task, state_obs, steps)
             returns = total.mean(dim=(0, 3))
             return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -float("inf")))
     total = torch.zeros(rows, dtype=obs.dtype, device=obs.device)
@@ -188,3 +199,14 @@ def _returns_of_trajectory(step, task, start: torch.Tensor, steps: torch.Tensor)
         ended_before = (done.cumsum(0) - done.long()) > 0  # a done at an earlier step
         reward = reward.masked_fill(ended_before, 0.0)
     return reward.sum(0)
+
+
+def _folded_returns(spec, params, start: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """:func:`_returns_of_trajectory` of a folded planning step, as a pure function of its spec and tensors."""
+    return _returns_of_trajectory(functools.partial(folded_step, spec, params), spec.task, start, steps)
+
+
+@functools.cache
+def _compiled_folded_returns():
+    """``torch.compile`` of :func:`_folded_returns`, created on first use (shapes are static: one compile each)."""
+    return torch.compile(_folded_returns, dynamic=False)

@@ -130,6 +130,7 @@ def test_resume_may_extend_iterations_but_not_change_the_method(tmp_path):
     ({"planner": {"type": "mppi"}}, "valid types: auto, rs, cem"),
     ({"planner": {"particles": 3}, "method": "pets"}, "multiple of model.ensemble_size"),
     ({"protocol": {"lr": 0}}, "protocol.lr must be > 0"),
+    ({"planner": {"compile": "yes"}}, "planner.compile must be true or false"),
     ({"logger": "mlflow"}, "valid loggers: csv, tensorboard, wandb, none"),
     ({"device": "tpu9"}, "not a torch device"),
     ({"protocol": {"epochz": 3}}, "valid keys in protocol"),

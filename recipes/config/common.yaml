@@ -45,6 +45,7 @@ planner:
   elites: null            # cem; paper 50
   cem_iterations: null    # cem; paper 5
   alpha: null             # cem smoothing; paper 0.1
+  compile: null           # true: torch.compile the imagined trajectory (speed only; each new shape compiles once)
 
 options: {}               # method-specific settings (a method's own config may fill this group)
 

@@ -78,6 +78,7 @@ DEFAULTS: dict[str, Any] = {
         "particles": None,
         "elites": None,
         "cem_iterations": None,
+        "compile": None,  # torch.compile the imagined trajectory (speed only)
         "alpha": None,
     },
     # free-form, method-specific settings (e.g. GrBAL's inner learning rate); each method checks its own
@@ -108,7 +109,7 @@ _PAPER = {
         "future_length": 10,
         "beta": 0.5,
     },
-    "planner": {"type": "auto", "horizon": 30, "elites": 50, "cem_iterations": 5, "alpha": 0.1},
+    "planner": {"type": "auto", "horizon": 30, "elites": 50, "cem_iterations": 5, "alpha": 0.1, "compile": False},
 }
 
 # What ``cpu`` and ``tiny`` change relative to ``paper`` (everything else is the paper's value).
@@ -302,6 +303,7 @@ def validate_config(cfg: Mapping) -> None:
     _require(pl["elites"] <= pl["candidates"], f"planner.elites ({pl['elites']}) must not exceed planner.candidates "
                                                f"({pl['candidates']})")
     _require(0.0 <= float(pl["alpha"]) < 1.0, f"planner.alpha must be in [0, 1), got {pl['alpha']!r}")
+    _require(isinstance(pl["compile"], bool), f"planner.compile must be true or false, got {pl['compile']!r}")
     _require(cfg["threads"] is None or (isinstance(cfg["threads"], int) and cfg["threads"] >= 1),
              f"threads must be null or an integer >= 1, got {cfg['threads']!r}")
     if cfg["logger"] in ("tensorboard", "wandb"):
@@ -351,6 +353,8 @@ def paper_departures(cfg: Mapping) -> list[str]:
             ref = (paper.get(group) or {}).get(key)
             if group == "planner" and key in ("elites", "cem_iterations", "alpha") and cfg["planner"]["type"] == "rs":
                 continue  # unused by random shooting
+            if group == "planner" and key == "compile":
+                continue  # speed only: the same planner
             if _norm(value) != _norm(ref):
                 out.append(f"{group}.{key}={value} (paper: {'the task default' if ref is None else ref})")
     return out

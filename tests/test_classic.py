@@ -168,8 +168,8 @@ def test_cartpole_batched_step_is_gymnasiums_dynamics():
 
 
 def test_pendulum_batched_step_matches_the_scalar_formula():
-    """Pendulum's batched numpy step against the scalar gymnasium-style formula: the same states; the reward
-    within 1e-12 (numpy's vectorized x**2 is x*x, Python's scalar ** is pow: they may differ in the last bit)."""
+    """Pendulum's step against the reference formula written out here (Python floats, math.sin): the same
+    trajectory up to rounding. (Batched == scalar step bit for bit: test_batched_step_equals_each_env_step.)"""
     from gymnasium.envs.classic_control.pendulum import angle_normalize
 
     env = get_task("pendulum").make_base_env()._env

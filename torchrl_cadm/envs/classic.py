@@ -38,6 +38,12 @@ def _columns(envs, names: tuple[str, ...]) -> list[np.ndarray]:
     return list(np.array([get(env) for env in envs], dtype=np.float64).reshape(len(envs), len(names)).T)
 
 
+def _sq(x: np.ndarray) -> np.ndarray:
+    """``x ** 2`` as scalar Python / numpy computes it (C ``pow``), elementwise; numpy's array ``x ** 2`` is ``x * x``,
+    which differs in the last bit now and then."""
+    return np.float_power(x, 2)
+
+
 def _states(envs) -> np.ndarray:
     return np.array([env.state for env in envs], dtype=np.float64).reshape(len(envs), -1)
 
@@ -45,10 +51,10 @@ def _states(envs) -> np.ndarray:
 class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
     """gymnasium CartPole whose reward is 1 on surviving steps and 0 on the failing one.
 
-    The dynamics are gymnasium's ``CartPoleEnv.step`` written over a batch of envs (:meth:`step_batch`, the
-    same operations in the same order; ``step`` runs it on a batch of one). Physics attributes (``force_mag``,
-    ``length``, ``polemass_length``, ...) are read from each env at every step. gymnasium's warning for stepping
-    past a termination is not reproduced.
+    ``step`` is gymnasium's ``CartPoleEnv.step``; :meth:`step_batch` (the fused backend) is the same
+    operations in the same order over a batch of envs, bit-identical (tested), reading the physics attributes
+    (``force_mag``, ``length``, ``polemass_length``, ...) of each env at every step. The batched step does not
+    keep gymnasium's counter of steps past a termination (which only feeds a warning).
 
     Example:
         >>> env = RandomCartPoleEnv()
@@ -59,9 +65,10 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
 
     _physics_attributes = ("force_mag", "polemass_length", "total_mass", "gravity", "length", "masspole", "tau")
 
-    def check_action(self, action) -> None:
-        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
-        assert self.state is not None, "Call reset before using step method."
+    def step(self, action):
+        obs, _, _, truncated, info = super().step(action)
+        failed = bool(abs(obs[0]) > _X_LIMIT or abs(obs[2]) > _THETA_LIMIT)
+        return obs, 0.0 if failed else 1.0, failed, truncated, info
 
     @classmethod
     def step_batch(cls, envs, action):
@@ -94,8 +101,9 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
 class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
     """gymnasium Pendulum with actions in ``[-1, 1]`` (torque ``2a``) and cost ``0.001 a^2``.
 
-    The step (:meth:`step_batch`, over a batch of envs; ``step`` runs it on a batch of one) reads the physics
-    attributes (``m``, ``l``, ``g``, ...) from each env at every step.
+    ``step`` is scalar numpy math per env; :meth:`step_batch` (the fused backend) is the same over a batch of
+    envs, bit-identical (tested: scalar ``x ** 2`` is C ``pow``, so the batch uses ``np.float_power(x, 2)``, not
+    numpy's ``x * x``), reading the physics attributes (``m``, ``l``, ``g``, ...) of each env at every step.
 
     Example:
         >>> env = RandomPendulumEnv()
@@ -110,14 +118,25 @@ class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
         super().__init__(render_mode=render_mode, g=10.0)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
 
+    def step(self, action):
+        th, thdot = self.state
+        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        u = self.max_torque * a
+        cost = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * a**2
+        newthdot = thdot + (3 * self.g / (2 * self.l) * np.sin(th) + 3.0 / (self.m * self.l**2) * u) * self.dt
+        newthdot = np.clip(newthdot, -self.max_speed, self.max_speed)
+        self.state = np.array([th + newthdot * self.dt, newthdot])
+        self.last_u = u
+        return self._get_obs(), -float(cost), False, False, {}
+
     @classmethod
     def step_batch(cls, envs, action):
         m, length, g, dt, max_torque, max_speed = _columns(envs, cls._physics_attributes)
         th, thdot = _states(envs).T
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(envs), -1)[:, 0], -1.0, 1.0)
         u = max_torque * a
-        cost = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * a**2
-        newthdot = thdot + (3 * g / (2 * length) * np.sin(th) + 3.0 / (m * length**2) * u) * dt
+        cost = _sq(angle_normalize(th)) + 0.1 * _sq(thdot) + 0.001 * _sq(a)
+        newthdot = thdot + (3 * g / (2 * length) * np.sin(th) + 3.0 / (m * _sq(length)) * u) * dt
         newthdot = np.clip(newthdot, -max_speed, max_speed)
         state = np.stack([th + newthdot * dt, newthdot], axis=-1)
         for env, row, torque in zip(envs, state, u.tolist()):

@@ -17,27 +17,34 @@ import numpy as np
 from torchrl_cadm.envs.base import Task
 
 
-class BatchSteppedEnv:
-    """Mixin for a gymnasium env whose ``step`` is a batched class method run on a batch of one.
+def step_matches_batch(cls: type, batch_method: str) -> bool:
+    """Whether ``cls``'s ``step`` is one its batched method reproduces: the nearest class in the MRO that defines
+    ``step`` also defines ``batch_method`` (a subclass that overrides ``step`` only must be stepped one by one).
 
-    Subclasses implement :meth:`step_batch` (advance several envs of the class at once, reading and writing
-    their state); ``step`` calls it with ``(self,)``, and :class:`BatchedSimStepper` with all the simulators
-    of a :class:`~torchrl_cadm.envs.FusedTaskEnv`, so the two paths run the same arithmetic.
+    Example:
+        >>> from torchrl_cadm.envs.classic import RandomPendulumEnv
+        >>> step_matches_batch(RandomPendulumEnv, "step_batch")
+        True
+    """
+    for klass in cls.__mro__:
+        if "step" in vars(klass):
+            return batch_method in vars(klass)
+    return False
+
+
+class BatchSteppedEnv:
+    """Mixin for a gymnasium env class that can also step several of its envs at once (:meth:`step_batch`).
+
+    ``step_batch`` must give exactly what the class's own ``step`` gives env by env (each family tests it);
+    :class:`BatchedSimStepper` uses it for the fused backend unless a subclass overrides ``step`` (then its own
+    ``step`` is called per env).
     """
 
     @classmethod
     def step_batch(cls, envs, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step ``envs`` with ``action`` (``[n, ...]``); return ``(obs [n, D] float32, reward [n] float64,
-        terminated [n] bool)``."""
+        """Step ``envs`` with ``action`` (``[n, ...]``), reading and writing their state; return
+        ``(obs [n, D] float32, reward [n] float64, terminated [n] bool)``."""
         raise NotImplementedError
-
-    def check_action(self, action) -> None:
-        """Validate one env's action before it is stepped (default: nothing)."""
-
-    def step(self, action):
-        self.check_action(action)
-        obs, reward, terminated = self.step_batch((self,), np.asarray(action)[None])
-        return obs[0], float(reward[0]), bool(terminated[0]), False, {}
 
 
 class BatchedSimStepper:
@@ -63,11 +70,12 @@ class BatchedSimStepper:
 
     @staticmethod
     def supports(sims) -> bool:
-        """Whether ``sims`` are a non-empty sequence of one :class:`BatchSteppedEnv` class not overriding ``step``."""
+        """Whether ``sims`` are a non-empty sequence of one :class:`BatchSteppedEnv` class whose ``step`` is the one
+        ``step_batch`` reproduces (no subclass below the class defining ``step_batch`` overrides ``step``)."""
         if not sims or not isinstance(sims[0], BatchSteppedEnv):
             return False
         cls = type(sims[0])
-        return cls.step is BatchSteppedEnv.step and all(type(sim) is cls for sim in sims)
+        return step_matches_batch(cls, "step_batch") and all(type(sim) is cls for sim in sims)
 
     def step(self, commands: np.ndarray) -> tuple[np.ndarray, ...]:
         obs, reward, terminated = self.env_class.step_batch(self.sims, commands)

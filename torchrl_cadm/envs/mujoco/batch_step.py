@@ -3,9 +3,8 @@
 The per-simulator work is only what MuJoCo must do for each one (write ``ctrl``, ``mj_step`` for
 ``frame_skip`` substeps, ``mj_rnePostConstraint`` as gymnasium does, copy ``qpos`` / ``qvel`` out);
 controls, observations, rewards and the instability flags are computed for all simulators at once with
-the env class's own batched :meth:`~torchrl_cadm.envs.mujoco.gym_envs._CaDMMujocoMixin.batch_ctrl` /
-``batch_outputs`` -- the very functions the single env's ``step`` calls with a batch of one, so the
-results are bit-identical to stepping each env with ``env.step``.
+the env class's batched :meth:`~torchrl_cadm.envs.mujoco.gym_envs._CaDMMujocoMixin.batch_ctrl` /
+``batch_outputs``, written to give bit for bit what the class's scalar ``step`` gives env by env (tested).
 """
 
 from __future__ import annotations
@@ -14,6 +13,7 @@ import mujoco
 import numpy as np
 
 from torchrl_cadm.envs.mujoco.gym_envs import _CaDMMujocoMixin
+from torchrl_cadm.envs.steppers import step_matches_batch
 
 
 class MujocoBatchStepper:
@@ -62,12 +62,12 @@ class MujocoBatchStepper:
     @staticmethod
     def supports(envs) -> bool:
         """Whether ``envs`` can be stepped together: a non-empty sequence of one :class:`_CaDMMujocoMixin`
-        class whose ``step`` is the base one (a subclass overriding ``step`` must be stepped by itself), with the
-        same ``frame_skip`` and model sizes."""
+        class whose ``step`` its ``batch_outputs`` reproduces (a subclass overriding ``step`` must be stepped by
+        itself), with the same ``frame_skip`` and model sizes."""
         if not envs:
             return False
         cls = type(envs[0])
-        if not isinstance(envs[0], _CaDMMujocoMixin) or cls.step is not _CaDMMujocoMixin.step:
+        if not isinstance(envs[0], _CaDMMujocoMixin) or not step_matches_batch(cls, "batch_outputs"):
             return False
         first = envs[0]
         return all(type(env) is cls and env.frame_skip == first.frame_skip and env.model.nq == first.model.nq

@@ -70,18 +70,17 @@ def unwrap_mujoco_env(env):
 
 
 class _CaDMMujocoMixin:
-    """Shared bookkeeping (nominal physics, float32 observation space, warning tracking) and the step.
+    """Shared bookkeeping (nominal physics, float32 observation space, warning tracking) and the batched step math.
 
-    The task-specific math of a step lives in two batched class methods that :class:`MujocoBatchStepper`
-    (the fused backend, all envs at once) and :meth:`step` (this env, a batch of one) share, so the two
-    paths cannot drift apart:
+    Each class's ``step`` is plain scalar code for one env (what gymnasium users and the serial backend run);
+    the fused backend's :class:`~torchrl_cadm.envs.mujoco.batch_step.MujocoBatchStepper` steps all envs at once
+    with the class's batched counterparts, which give the same results bit for bit (tested per class):
 
     * :meth:`batch_ctrl` -- the simulator's ``ctrl`` ``[n, nu]`` from the agent's actions ``[n, nu]`` (float64);
     * :meth:`batch_outputs` -- observations ``[n, obs_dim]`` (float32) and rewards ``[n]`` (float64) from the
-      actions, the controls, the forward velocities and the post-step ``qpos`` / ``qvel``.
-
-    ``forward_position(data)`` (``None``: no forward velocity in the observation) reads the x-position whose
-    change over the step, divided by ``dt``, is the forward velocity.
+      actions, the controls, the forward velocities and the post-step ``qpos`` / ``qvel``;
+    * :meth:`forward_position_view` -- a view of the x-position whose change over the step, divided by ``dt``,
+      is the forward velocity (``None``: not used).
     """
 
     obs_dim: int
@@ -120,24 +119,6 @@ class _CaDMMujocoMixin:
         """``(obs [n, obs_dim] float32, reward [n] float64)`` after a step (all arguments batched over ``n``)."""
         raise NotImplementedError
 
-    def step(self, action):
-        action = np.asarray(action, dtype=np.float64)
-        batch = action.reshape(1, -1)
-        view = self.forward_position_view()
-        x_before = float(view[0]) if view is not None else 0.0
-        ctrl = self.batch_ctrl(batch, (self,))
-        self._simulate(ctrl.reshape(action.shape))
-        velocity = np.array([(float(view[0]) - x_before) / self.dt if view is not None else 0.0])
-        obs, reward = self.batch_outputs(batch, ctrl, velocity, self.data.qpos[None], self.data.qvel[None],
-                                         self.dt)
-        if view is not None:
-            self._x_velocity = float(velocity[0])
-        info = self._step_info(batch[0], ctrl[0], velocity[0])
-        return obs[0], float(reward[0]), False, False, info
-
-    def _step_info(self, action, ctrl, velocity) -> dict:
-        return {}
-
 
 def _sum_of_squares(x: np.ndarray) -> np.ndarray:
     return np.square(x).sum(-1)
@@ -174,12 +155,19 @@ class _ForwardVelocityMixin(_CaDMMujocoMixin):
         self._x_velocity = 0.0
         return super().reset_model()
 
+    def _x_position(self) -> float:
+        return float(self.forward_position_view()[0])
+
+    def _advance(self, ctrl: np.ndarray) -> float:
+        """Simulate one env step with ``ctrl``; return (and store for the observation) the x-velocity."""
+        x_before = self._x_position()
+        self._simulate(ctrl)
+        self._x_velocity = (self._x_position() - x_before) / self.dt
+        return self._x_velocity
+
     @classmethod
     def batch_observation(cls, velocity, qpos, qvel) -> np.ndarray:
         return _obs(velocity, qpos[:, cls.skipped_qpos :], qvel, n=len(velocity), obs_dim=cls.obs_dim)
-
-    def _step_info(self, action, ctrl, velocity) -> dict:
-        return {"x_velocity": float(velocity), "reward_ctrl": -self.ctrl_cost_weight * float(_sum_of_squares(action))}
 
 
 class CaDMHalfCheetahEnv(_ForwardVelocityMixin, HalfCheetahEnv):
@@ -195,7 +183,6 @@ class CaDMHalfCheetahEnv(_ForwardVelocityMixin, HalfCheetahEnv):
 
     obs_dim = 18
     skipped_qpos = 1
-    ctrl_cost_weight = HALFCHEETAH_CTRL_COST
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -203,6 +190,16 @@ class CaDMHalfCheetahEnv(_ForwardVelocityMixin, HalfCheetahEnv):
 
     def forward_position_view(self) -> np.ndarray:
         return self.data.qpos[0:1]
+
+    def _x_position(self) -> float:
+        return float(self.data.qpos[0])
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        x_velocity = self._advance(action * self.actuator_mask)
+        ctrl_cost = HALFCHEETAH_CTRL_COST * float(np.sum(np.square(action)))
+        info = {"x_velocity": x_velocity, "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), x_velocity - ctrl_cost, False, False, info
 
     @classmethod
     def batch_ctrl(cls, action, envs):
@@ -225,10 +222,23 @@ class CaDMAntEnv(_ForwardVelocityMixin, AntEnv):
 
     obs_dim = 28
     skipped_qpos = 2
-    ctrl_cost_weight = ANT_CTRL_COST
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._torso = self.model.body("torso").id
 
     def forward_position_view(self) -> np.ndarray:
-        return self.data.xpos[self.model.body("torso").id, 0:1]
+        return self.data.xpos[self._torso, 0:1]
+
+    def _x_position(self) -> float:
+        return float(self.data.xpos[self._torso, 0])
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        x_velocity = self._advance(action)
+        ctrl_cost = ANT_CTRL_COST * float(np.sum(np.square(action)))
+        info = {"x_velocity": x_velocity, "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), x_velocity - ctrl_cost + ANT_ALIVE_BONUS, False, False, info
 
     @classmethod
     def batch_outputs(cls, action, ctrl, velocity, qpos, qvel, dt):
@@ -268,8 +278,13 @@ class CaDMSlimHumanoidEnv(_CaDMMujocoMixin, HumanoidEnv):
         reward = HUMANOID_VELOCITY_WEIGHT / dt * qvel[:, 0] - HUMANOID_CTRL_COST * _sum_of_squares(ctrl) + alive
         return _obs(qpos[:, 2:], qvel, n=len(qpos), obs_dim=cls.obs_dim), reward
 
-    def _step_info(self, action, ctrl, velocity) -> dict:
-        ctrl_cost = HUMANOID_CTRL_COST * float(_sum_of_squares(ctrl))
+    def step(self, action):
+        ctrl = HUMANOID_ACTION_SCALE * np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._simulate(ctrl)
         z = self.data.qpos[2]
+        velocity = HUMANOID_VELOCITY_WEIGHT / self.dt * self.data.qvel[0]
+        ctrl_cost = HUMANOID_CTRL_COST * float(np.sum(np.square(ctrl)))
         alive = HUMANOID_ALIVE_BONUS * float(HUMANOID_HEALTHY_Z[0] <= z <= HUMANOID_HEALTHY_Z[1])
-        return {"x_velocity": float(self.data.qvel[0]), "reward_ctrl": -ctrl_cost, "reward_alive": alive}
+        reward = velocity - ctrl_cost + alive
+        info = {"x_velocity": float(self.data.qvel[0]), "reward_ctrl": -ctrl_cost, "reward_alive": alive}
+        return self._get_obs(), reward, False, False, info

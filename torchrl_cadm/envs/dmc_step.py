@@ -44,7 +44,8 @@ class DMCLoopStepper:
         obs = np.empty((n, self._obs_dim), dtype=np.float32)
         reward = np.empty(n)
         terminated, truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-        unstable = np.zeros(n, dtype=bool)
+        warned = np.zeros(n, dtype=bool)
+        finite = np.ones(n, dtype=bool)
         for i, handle in enumerate(self.handles):
             suite = handle._env
             physics = suite.physics
@@ -53,8 +54,9 @@ class DMCLoopStepper:
             with physics.suppress_physics_errors():
                 time_step = suite.step(commands[i])
             data = physics.data.ptr
-            warned = bool(data.warning.number.any())
-            vars(handle)["last_step_warned"] = warned  # a plain attribute: skip nn.Module.__setattr__
+            warned[i] = data.warning.number.any()
+            if not np.isfinite(data.qpos.sum() + data.qvel.sum()):  # fast path: one check per env
+                finite[i] = np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
             obs[i] = self._flat(time_step.observation)
             reward[i] = time_step.reward
             if time_step.step_type == StepType.LAST:
@@ -62,8 +64,9 @@ class DMCLoopStepper:
                     truncated[i] = True
                 else:
                     terminated[i] = True
-            unstable[i] = warned or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
-        return obs, reward, terminated, truncated, unstable
+        for handle, flag in zip(self.handles, warned.tolist()):
+            vars(handle)["last_step_warned"] = flag  # a plain attribute: skip nn.Module.__setattr__
+        return obs, reward, terminated, truncated, warned | ~finite
 
     def reset_sim(self, i: int) -> np.ndarray:
         """Reset simulator ``i`` (as ``FlatDMControlEnv.reset``) and return its flat observation."""

@@ -318,3 +318,17 @@ def test_each_family_gets_its_batched_stepper():
             out, td = warned.step_and_maybe_reset(td.set("action", torch.zeros(1, 1)))
             flags.append(bool(out["next", "truncated"]))
     assert flags == [False, True, False]
+
+
+def test_outputs_are_plain_cpu_tensordicts():
+    """The hot path's tensordict construction gives what TensorDict(...) would: device on every node."""
+    from tensordict import TensorDict
+
+    env = make_env("pendulum", num_envs=2, seed=0, history_length=2)
+    td = env.reset()
+    out, root = env.step_and_maybe_reset(td.set("action", torch.zeros(2, 1)))
+    for data in (td, out["next"], root):
+        assert type(data) is TensorDict and data.device == torch.device("cpu")
+        assert data["history"].device == data["physics"].device == torch.device("cpu")
+        assert data["history"].batch_size == data.batch_size == (2,)
+    assert torch.equal(root.to_tensordict()["observation"], out["next", "observation"])

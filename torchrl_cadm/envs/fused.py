@@ -20,7 +20,7 @@ from tensordict.base import NO_DEFAULT
 from torchrl.envs import EnvBase
 
 from torchrl_cadm.envs.base import Task, get_task
-from torchrl_cadm.envs.randomize import regime_corners, sample_parameters
+from torchrl_cadm.envs.randomize import draw_parameters, regime_corners
 from torchrl_cadm.envs.steppers import make_stepper
 
 _REUSED = ("observation", "step_count")  # emitted root entries read back (by identity) at the next step
@@ -39,7 +39,7 @@ class FusedTaskEnv(EnvBase):
     """``num_envs`` randomized simulators of a task, fused into one batched TorchRL env.
 
     Equivalent to ``make_env(task, regime, num_envs, backend="serial")``: physics drawn at every (partial)
-    reset with :func:`~torchrl_cadm.envs.randomize.sample_parameters` from each simulator's own seeded
+    reset with :func:`~torchrl_cadm.envs.randomize.sample_parameters`'s draw from each simulator's own seeded
     ``np_random`` and applied with ``task.set_physics`` before the simulator resets; the instability guard
     (non-finite observation / reward or ``task.unstable``: observation replaced by the last finite one, reward
     0, ``truncated`` and ``done`` set, a ``RuntimeWarning``); the last ``history_length`` transitions under
@@ -179,6 +179,20 @@ class FusedTaskEnv(EnvBase):
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return self._out(torch.from_numpy(array))
 
+    def _td(self, source: dict) -> TensorDict:
+        """``TensorDict._new_unsafe(source, batch_size, device)`` (nested dicts become nested tensordicts), with the
+        device set afterwards: the same tensordict without re-parsing the device for every node, a measurable
+        share of a batch step."""
+        if not self._on_cpu or self.device is None:
+            return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
+        td = TensorDict._new_unsafe(source, batch_size=self.batch_size)
+        device = self.device
+        td._device = device
+        for key, value in source.items():
+            if type(value) is dict:
+                td._tensordict[key]._device = device
+        return td
+
     def _physics_td(self) -> dict:
         """The episode's physics tensors, emitted (as RandomizePhysics does) as the same tensors every step.
 
@@ -223,7 +237,7 @@ class FusedTaskEnv(EnvBase):
         physics = self._physics
         for j, i in enumerate(rows):
             handle = self._handles[i]
-            params = sample_parameters(task, self._env_corners[i], task.np_random(handle))
+            params = draw_parameters(task, self._env_corners[i], task.np_random(handle))
             task.set_physics(handle, params)
             for name, value in params.items():
                 physics[name][i] = value
@@ -261,7 +275,7 @@ class FusedTaskEnv(EnvBase):
         }
         if self.history_length:
             source["history"] = self._history_td(*self._empty_history(n))
-        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
+        return self._td(source)
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -293,7 +307,7 @@ class FusedTaskEnv(EnvBase):
             source["history"] = self._history_td(*history)
         # for the fast step_mdp / auto-reset of step_and_maybe_reset
         self._cache["last"] = (source, arrays, history)
-        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
+        return self._td(source)
 
     def _guard(self, bad: np.ndarray, obs: np.ndarray, reward: np.ndarray, truncated: np.ndarray) -> None:
         """The instability guard on the envs flagged ``bad`` (in place on the step's arrays)."""
@@ -359,7 +373,7 @@ class FusedTaskEnv(EnvBase):
                     for key, value in source.items() if key != "reward"}
             root.update((key, value.copy() if isinstance(value, TensorDictBase) else value)
                         for key, value in extras.items())
-            return tensordict, TensorDict._new_unsafe(root, batch_size=self.batch_size, device=self.device)
+            return tensordict, self._td(root)
         return tensordict, self._auto_reset(done, arrays, history, extras)
 
     def _auto_reset(self, done: np.ndarray, arrays: dict, history, extras: dict) -> TensorDictBase:
@@ -397,7 +411,7 @@ class FusedTaskEnv(EnvBase):
                     extras[key] = torch.where(keep.reshape(-1, *[1] * (value.ndim - 1)), value,
                                               torch.zeros((), dtype=value.dtype, device=value.device))
         source.update(extras)
-        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
+        return self._td(source)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for sim in getattr(self, "_sims", ()):

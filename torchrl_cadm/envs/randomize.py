@@ -66,7 +66,19 @@ def sample_parameters(task: Task | str, regime: str | Corners, rng: np.random.Ge
         ['force', 'length']
     """
     task = get_task(task)
-    corners = regime_corners(task, regime)
+    return draw_parameters(task, regime_corners(task, regime), rng)
+
+
+def draw_parameters(task: Task, corners: list[dict[str, list]], rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """:func:`sample_parameters` on corners already validated by :func:`regime_corners` (the same draws).
+
+    Example:
+        >>> task = get_task("pendulum")
+        >>> corners = regime_corners(task, "train")
+        >>> draw_parameters(task, corners, np.random.default_rng(0))["mass"] == sample_parameters(
+        ...     task, "train", np.random.default_rng(0))["mass"]
+        True
+    """
     corner = corners[int(rng.integers(len(corners)))] if len(corners) > 1 else corners[0]
     params = {}
     for name in task.parameter_names:

@@ -313,11 +313,13 @@ def test_each_family_gets_its_batched_stepper():
     warned = FusedTaskEnv(_WarningTask(), nominal, history_length=0)  # the task overrides unstable
     td = warned.reset()
     flags = []
-    with pytest.warns(RuntimeWarning, match="unstable"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         for _ in range(3):
             out, td = warned.step_and_maybe_reset(td.set("action", torch.zeros(1, 1)))
             flags.append(bool(out["next", "truncated"]))
     assert flags == [False, True, False]
+    assert [str(w.message) for w in caught if "unstable" in str(w.message)]
 
 
 def test_outputs_are_plain_cpu_tensordicts():

@@ -378,7 +378,6 @@ class FusedTaskEnv(EnvBase):
 
     def _auto_reset(self, done: np.ndarray, arrays: dict, history, extras: dict) -> TensorDictBase:
         """The root after a step in which the envs ``done`` ended: they are reset, the others carry on."""
-        n = self.num_envs
         rows = done.nonzero()[0].tolist()
         obs = arrays["observation"].copy()
         obs[rows] = self._reset_rows(rows)

@@ -131,13 +131,15 @@ def test_fast_rollout_equals_stepwise_rollout(task, e, prob, ctx_dim, sample):
 
 
 def test_compiled_rollout_equals_eager():
-    """``compile=True`` (one ``torch.compile``-d trajectory per shape) gives the eager returns."""
+    """``compile=True`` (one ``torch.compile``-d trajectory per shape) gives the eager returns, noise included."""
     model = _fitted(CaDMWorldModel("halfcheetah", context_dim=3, ensemble_size=2, probabilistic=True, hidden=(8,)))
     t = model.task
     gen = torch.Generator().manual_seed(6)
     obs, acts = torch.randn(2, t.obs_dim, generator=gen), torch.rand(2, 4, 3, t.action_dim, generator=gen)
     ctx = member_context(torch.randn(2, 2, 3, generator=gen), 2, 2)
-    kwargs = dict(num_particles=4, sample=False)
-    eager = imagined_returns(model, t, obs, acts, ctx, **kwargs)
-    compiled = imagined_returns(model, t, obs, acts, ctx, compile=True, **kwargs)
-    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    for sample in (False, True):  # sampled: the same noise too (torch's RNG inside the compiled code)
+        torch.manual_seed(7)
+        eager = imagined_returns(model, t, obs, acts, ctx, num_particles=4, sample=sample)
+        torch.manual_seed(7)
+        compiled = imagined_returns(model, t, obs, acts, ctx, num_particles=4, sample=sample, compile=True)
+        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)

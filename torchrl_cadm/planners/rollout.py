@@ -125,8 +125,7 @@ def imagined_returns(
             builds it once per plan and passes it to every iteration); ``None``: built here when the model has it.
         compile: run the whole imagined trajectory of a :class:`~torchrl_cadm.modules.planning_step.PlanningStep`
             as one ``torch.compile``-d function (the per-op overhead of the horizon loop goes; each new shape
-            compiles once, tens of seconds on a CPU; sampled noise comes from the compiled RNG, not torch's eager
-            stream).
+            compiles once, tens of seconds on a CPU).
 
     Returns:
         ``[B, N]`` returns (mean over particles); ``-inf`` where non-finite.
@@ -208,5 +207,16 @@ def _folded_returns(spec, params, start: torch.Tensor, steps: torch.Tensor) -> t
 
 @functools.cache
 def _compiled_folded_returns():
-    """``torch.compile`` of :func:`_folded_returns`, created on first use (shapes are static: one compile each)."""
-    return torch.compile(_folded_returns, dynamic=False)
+    """``torch.compile`` of :func:`_folded_returns`, created on first use (shapes are static: one compile each).
+
+    Compiled with inductor's ``fallback_random`` (the noise of probabilistic members from torch's own RNG, as in
+    eager mode: inductor's generated RNG was 1.6x slower for PE-TS on a CPU)."""
+    import torch._inductor.config as inductor_config
+
+    compiled = torch.compile(_folded_returns, dynamic=False)
+
+    def run(*args):
+        with inductor_config.patch(fallback_random=True):  # compiles (first call of a shape) happen in here
+            return compiled(*args)
+
+    return run

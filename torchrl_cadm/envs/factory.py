@@ -24,7 +24,7 @@ def make_single_env(task: Task | str, regime="train", device="cpu") -> Transform
 
     Example:
         >>> env = make_single_env("pendulum", "extreme")
-        >>> env.set_seed(0)
+        >>> _ = env.set_seed(0)
         >>> sorted(env.reset()["physics"].keys())
         ['length', 'mass']
     """

@@ -75,8 +75,8 @@ def draw_parameters(task: Task, corners: list[dict[str, list]], rng: np.random.G
     Example:
         >>> task = get_task("pendulum")
         >>> corners = regime_corners(task, "train")
-        >>> draw_parameters(task, corners, np.random.default_rng(0))["mass"] == sample_parameters(
-        ...     task, "train", np.random.default_rng(0))["mass"]
+        >>> bool(draw_parameters(task, corners, np.random.default_rng(0))["mass"] == sample_parameters(
+        ...     task, "train", np.random.default_rng(0))["mass"])
         True
     """
     corner = corners[int(rng.integers(len(corners)))] if len(corners) > 1 else corners[0]
@@ -109,7 +109,7 @@ class RandomizePhysics(Transform):
         >>> from torchrl.envs import TransformedEnv
         >>> task = get_task("cartpole")
         >>> env = TransformedEnv(task.make_base_env(), RandomizePhysics(task, "train"))
-        >>> env.set_seed(0)
+        >>> _ = env.set_seed(0)
         >>> float(env.reset()["physics", "force"]) in range(5, 16)
         True
     """

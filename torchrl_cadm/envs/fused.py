@@ -332,10 +332,17 @@ class FusedTaskEnv(EnvBase):
             delta, hist_action, mask = self._empty_history(n)
         else:
             delta, hist_action, mask = (self._input_array(history, key, slot) for key, slot in _HISTORY_SLOTS)
-        new_action = _np(action).astype(np.float32).reshape(n, 1, task.action_dim)
-        return (np.concatenate([delta[:, 1:], (next_obs - obs)[:, None]], axis=1),
-                np.concatenate([hist_action[:, 1:], new_action], axis=1),
-                np.concatenate([mask[:, 1:], np.ones((n, 1), dtype=bool)], axis=1))
+        # fresh arrays (emitted tensors are never written again), the newest transition in the last slot
+        new_delta = np.empty(delta.shape, dtype=np.float32)
+        new_delta[:, :-1] = delta[:, 1:]
+        np.subtract(next_obs, obs, out=new_delta[:, -1])
+        new_action = np.empty(hist_action.shape, dtype=np.float32)
+        new_action[:, :-1] = hist_action[:, 1:]
+        new_action[:, -1] = _np(action).reshape(n, task.action_dim)
+        new_mask = np.empty(mask.shape, dtype=bool)
+        new_mask[:, :-1] = mask[:, 1:]
+        new_mask[:, -1] = True
+        return new_delta, new_action, new_mask
 
     # ------------------------------------------------------------------ fast paths
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -188,3 +188,30 @@ def test_pendulum_batched_step_matches_the_scalar_formula():
         assert reward == pytest.approx(-cost, rel=0, abs=1e-12)
         assert np.allclose(env.state, [th, thdot], rtol=0, atol=1e-12)
         assert np.allclose(obs, np.array([math.cos(th), math.sin(th), thdot], dtype=np.float32), rtol=0, atol=1e-6)
+
+
+def test_pendulum_starts_hanging_down_as_the_original():
+    from torchrl_cadm.envs.classic import RandomPendulumEnv
+
+    env = RandomPendulumEnv()
+    states = np.array([(env.reset(seed=s), env.state.copy())[1] for s in range(400)])
+    theta, thdot = states[:, 0], states[:, 1]
+    off_bottom = np.abs(np.angle(np.exp(1j * (theta - math.pi))))  # distance from the hanging position
+    assert off_bottom.max() <= math.pi / 8 + 1e-9 and off_bottom.max() > 0.9 * math.pi / 8
+    assert (np.abs(thdot) <= 0.2).all() and np.abs(thdot).max() > 0.18
+    assert (np.abs(theta) <= math.pi).all() and (theta > 0).any() and (theta < 0).any()  # wrapped, both sides
+    np.testing.assert_array_equal(env.reset(seed=7)[0], env.reset(seed=7)[0])
+    uniform = RandomPendulumEnv(reset_mode="uniform")
+    thetas = np.array([(uniform.reset(seed=s), uniform.state[0])[1] for s in range(400)])
+    assert np.abs(thetas).min() < 0.5  # gymnasium's start also covers the top
+    with pytest.raises(ValueError, match="down, uniform"):
+        RandomPendulumEnv(reset_mode="top")
+
+
+@pytest.mark.parametrize("backend", ["fused", "serial"])
+def test_pendulum_episodes_start_at_the_bottom_in_every_regime(backend):
+    for regime in REGIMES:
+        env = make_env("pendulum", regime, num_envs=4, seed=3, history_length=1, backend=backend)
+        for _ in range(3):
+            obs = env.reset()["observation"]
+            assert (obs[..., 0] <= math.cos(7 * math.pi / 8) + 1e-6).all() and (obs[..., 2].abs() <= 0.2).all()

@@ -8,7 +8,9 @@ which ends the episode. Termination is decided on the float32 observation the ag
 Pendulum: the reference dynamics ``theta_dot += (3g/(2l) sin(theta) + 3/(m l^2) u) dt`` (gymnasium's, with
 ``m`` and ``l`` randomized), observation ``[cos theta, sin theta, theta_dot]``. The agent-facing action
 is ``a`` in ``[-1, 1]`` and the applied torque is ``u = 2a`` (as the original's action rescaling); the
-reward is on the current state, ``-(theta^2 + 0.1 theta_dot^2 + 0.001 a^2)``.
+reward is on the current state, ``-(theta^2 + 0.1 theta_dot^2 + 0.001 a^2)``. Episodes start hanging down,
+``theta ~ U[7pi/8, 9pi/8]`` (wrapped to ``[-pi, pi]``), ``theta_dot ~ U[-0.2, 0.2]``, as in the original CaDM
+env (``reset_mode="uniform"`` gives gymnasium's ``theta ~ U[-pi, pi]``, ``theta_dot ~ U[-1, 1]``).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from torchrl_cadm.envs.steppers import BatchSteppedEnv
 
 _X_LIMIT = 2.4
 _THETA_LIMIT = 12 * 2 * math.pi / 360
+PENDULUM_RESET_MODES = ("down", "uniform")
 
 
 def _columns(envs, names: tuple[str, ...]) -> list[np.ndarray]:
@@ -99,24 +102,42 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
 
 
 class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
-    """gymnasium Pendulum with actions in ``[-1, 1]`` (torque ``2a``) and cost ``0.001 a^2``.
+    """gymnasium Pendulum with actions in ``[-1, 1]`` (torque ``2a``), cost ``0.001 a^2`` and a hanging start.
 
     ``step`` is scalar numpy math per env; :meth:`step_batch` (the fused backend) is the same over a batch of
     envs, bit-identical (tested: scalar ``x ** 2`` is C ``pow``, so the batch uses ``np.float_power(x, 2)``, not
     numpy's ``x * x``), reading the physics attributes (``m``, ``l``, ``g``, ...) of each env at every step.
 
+    Args:
+        render_mode: gymnasium's render mode.
+        reset_mode: the initial-state distribution. ``"down"`` (default, the original CaDM env's): hanging near
+            the bottom, ``theta ~ U[7pi/8, 9pi/8]`` wrapped to ``[-pi, pi]``, ``theta_dot ~ U[-0.2, 0.2]``, so every
+            episode needs a swing-up. ``"uniform"``: gymnasium's ``theta ~ U[-pi, pi]``, ``theta_dot ~ U[-1, 1]``.
+
     Example:
         >>> env = RandomPendulumEnv()
         >>> obs, _ = env.reset(seed=0)
-        >>> env.action_space.high
-        array([1.], dtype=float32)
+        >>> env.action_space.high, bool(obs[0] < -0.9)   # cos(theta) near -1: hanging down
+        (array([1.], dtype=float32), True)
     """
 
     _physics_attributes = ("m", "l", "g", "dt", "max_torque", "max_speed")
 
-    def __init__(self, render_mode=None):
+    def __init__(self, render_mode=None, reset_mode: str = "down"):
+        if reset_mode not in PENDULUM_RESET_MODES:
+            raise ValueError(f"unknown reset_mode {reset_mode!r}; valid choices: {', '.join(PENDULUM_RESET_MODES)}")
         super().__init__(render_mode=render_mode, g=10.0)
+        self.reset_mode = reset_mode
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        if self.reset_mode == "uniform":
+            return super().reset(seed=seed, options=options)
+        gymnasium.Env.reset(self, seed=seed)  # seeds self.np_random
+        theta, thdot = self.np_random.uniform(low=(0.875 * np.pi, -0.2), high=(1.125 * np.pi, 0.2))
+        self.state = np.array([angle_normalize(theta), thdot])
+        self.last_u = None
+        return self._get_obs(), {}
 
     def step(self, action):
         th, thdot = self.state

@@ -172,6 +172,21 @@ def test_guard_on_a_blown_up_mujoco_sim():
     assert out["next", "reward"][1].item() == 0.0 and torch.isfinite(out["next", "observation"]).all()
 
 
+@pytest.mark.parametrize("name", DMC_TASKS)
+def test_guard_on_a_blown_up_dmc_sim_matches_serial(name):
+    """A dm_control simulator blown up mid-episode: no PhysicsError, truncated with a warning, as serial."""
+    serial, fused = both(name, regime="extreme", num_envs=2, seed=0, history_length=2)
+    outs = []
+    for env, handles in ((serial, [w.base_env for w in serial.base_env._envs]), (fused, fused.handles)):
+        td = env.reset()
+        handles[1].physics.data.qvel[:] = 1e12
+        with pytest.warns(RuntimeWarning, match="unstable"):
+            outs.append(env.step(td.set("action", torch.zeros(2, 6)))["next"])
+        assert handles[1].physics._warnings_cause_exception  # dm_control's own setting (raise) is restored
+    assert_same(*outs)
+    assert outs[1]["truncated"].squeeze(-1).tolist() == [False, True]
+
+
 # ---------------------------------------------------------------------- collectors, errors
 def test_collector_gives_the_serial_data():
     task = short_task("halfcheetah", 7)

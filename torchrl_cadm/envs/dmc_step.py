@@ -51,8 +51,13 @@ class DMCLoopStepper:
             physics = suite.physics
             data = physics.data.ptr  # the raw MjData (cheaper views than dm_control's wrappers)
             data.warning.number[:] = 0
-            with physics.suppress_physics_errors():
+            # physics.suppress_physics_errors() written out (its context manager costs more than the toggle)
+            raises = physics._warnings_cause_exception
+            physics._warnings_cause_exception = False
+            try:
                 time_step = suite.step(commands[i])
+            finally:
+                physics._warnings_cause_exception = raises
             data = physics.data.ptr
             warned[i] = data.warning.number.any()
             if not np.isfinite(data.qpos.sum() + data.qvel.sum()):  # fast path: one check per env

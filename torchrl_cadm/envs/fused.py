@@ -112,7 +112,7 @@ class FusedTaskEnv(EnvBase):
         self._on_cpu = self.device is None or self.device.type == "cpu"
         self._copy_specs(regime)
         # the bare TorchRL wrappers are kept as handles (what task.set_physics / np_random / unstable take);
-        # their gymnasium envs are stepped directly
+        # their simulators (gymnasium envs, dm_control suite envs) are stepped directly by the stepper
         self._handles = [task.make_base_env() for _ in range(num_envs)]
         self._sims = [task.gym_env(handle) for handle in self._handles]
         self._stepper = make_stepper(task, self._handles, self._sims)

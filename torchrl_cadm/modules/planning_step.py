@@ -120,8 +120,7 @@ class PlanningStep:
             activation=net._activation_ if net._activation_ is not None else net.activation,
         )
         self._params: StepParams | None = None
-        if self._bias_in.shape[1] > 1:  # B known from the context
-            self.params(self._bias_in.shape[1])
+        self.params(self._bias_in.shape[1])  # B from the context (1: the same first layer for every env)
 
     def params(self, batch: int) -> "StepParams":
         """The step's tensors for ``batch`` envs (the first layer laid out per (member, env) once)."""
@@ -136,10 +135,14 @@ class PlanningStep:
             )
         return self._params
 
+    def params_for(self, batch: int) -> "StepParams":
+        """:meth:`params` for inputs with ``batch`` envs (without per-env contexts all rows share one matmul)."""
+        return self.params(batch if self._bias_in.shape[1] > 1 else 1)
+
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         # no no_grad() wrapper (it costs more per call than a small step's elementwise work): the weights are
         # detached, and the planners call it under no_grad
-        return folded_step(self.spec, self.params(obs.shape[1]), obs, action)
+        return folded_step(self.spec, self.params_for(obs.shape[1]), obs, action)
 
 
 class StepSpec(NamedTuple):

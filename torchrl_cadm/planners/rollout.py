@@ -156,7 +156,7 @@ def imagined_returns(
         fast_step = step if step is not None else model_api.planning_step(model, context, sample=sample)
         if fast_step is not None:
             if compile and hasattr(fast_step, "spec"):
-                total = _compiled_folded_returns()(fast_step.spec, fast_step.params(b), state_obs, steps)
+                total = _compiled_folded_returns()(fast_step.spec, fast_step.params_for(b), state_obs, steps)
             else:
                 total = _returns_of_trajectory(fast_step, task, state_obs, steps)
             returns = total.mean(dim=(0, 3))

@@ -127,7 +127,7 @@ def test_grbal_policy_adapts_from_the_env_history():
 def test_rebal_envs_carry_the_tracker_state_and_the_buffer_does_not_store_it():
     cfg, parts = parts_for("rebal")
     env = make_env("pendulum", num_envs=2, seed=0, history_length=cfg["model"]["history_length"])
-    _append_method_transforms(env, parts)
+    env = _append_method_transforms(env, parts)
     td = env.rollout(4, parts.policy)
     h = td["rebal", "h"]
     assert h.shape == (2, 4, cfg["options"]["hidden_size"])

@@ -12,8 +12,8 @@ denormalizes the output. :class:`PlanningStep` does that work once per plan inst
 
 Each step is then ``obs_preproc``, one concatenation, one batched matmul per layer (the first batched over
 ``E * B``), the activations and ``obs_postproc`` (one ``addcmul`` when the task's post-processing is
-``obs * keep + pred``, which is checked on random probes at construction). The result equals ``predict`` up to float rounding, and
-with the same RNG state it draws the same noise.
+``obs * keep + pred``, which is checked on random probes at construction). The result equals ``predict`` up to
+float rounding, and with the same RNG state it draws the same noise.
 """
 
 from __future__ import annotations

@@ -12,7 +12,9 @@ bare forward passes of the network's layers over the same rows: one ``baddbmm`` 
 no normalization, pre/post-processing, reward or planner around them) and, where it applies, the
 speedup over TorchRL's stock ``CEMPlanner`` stepping a :class:`DynamicsModelEnv` over the same model
 (at ``B=1``, its stock use; particles ride in a feature dim of the observation). Timings interleave the
-variants: times are medians over rounds, ratios the medians of the per-round ratios. One JSON line per config on stdout; ``--out`` writes them with run metadata.
+variants: times are medians over rounds, ratios the medians of the per-round ratios. ``--compile`` adds
+``CEMPlanner(compile=True)`` (its compile time reported apart). One JSON line per config on stdout; ``--out``
+writes them with run metadata.
 
 Usage::
 

@@ -143,3 +143,15 @@ def test_compiled_rollout_equals_eager():
         torch.manual_seed(7)
         compiled = imagined_returns(model, t, obs, acts, ctx, num_particles=4, sample=sample, compile=True)
         torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["rs", "cem"])
+def test_recipe_planner_compile_setting_reaches_the_planner(kind):
+    from torchrl_cadm.training.methods import build_planner
+
+    task = "pendulum"
+    model = CaDMWorldModel(task, context_dim=2, hidden=(8,))
+    cfg = {"type": kind, "horizon": 3, "candidates": 8, "particles": 1, "elites": 2, "cem_iterations": 2,
+           "alpha": 0.1}
+    assert not build_planner(model, get_task(task), cfg).compile  # default: eager
+    assert build_planner(model, get_task(task), {**cfg, "compile": True}).compile

@@ -155,3 +155,25 @@ def test_recipe_planner_compile_setting_reaches_the_planner(kind):
            "alpha": 0.1}
     assert not build_planner(model, get_task(task), cfg).compile  # default: eager
     assert build_planner(model, get_task(task), {**cfg, "compile": True}).compile
+
+
+def test_planning_step_edge_inputs():
+    """Broadcast env dims, a non-finite observation in a column the post-processing drops, bad contexts, and a
+    model without hidden layers (no planning step: the planners use predict)."""
+    model = _fitted(CaDMWorldModel("halfcheetah", context_dim=2, ensemble_size=2, hidden=(8,)))
+    ctx = torch.randn(2, 3, 1, 1, 2)
+    step = model.planning_step(ctx, sample=False)
+    obs, act = torch.randn(2, 1, 4, 1, 18), torch.rand(1, 3, 4, 1, 6)  # obs shared by the 3 envs
+    torch.testing.assert_close(step(obs, act), model.predict(obs, act, ctx, sample=False), rtol=1e-5, atol=1e-5)
+    obs = torch.randn(2, 3, 4, 1, 18)
+    obs[0, 0, 0, 0, 0] = float("inf")  # column 0 is predicted absolute: the input's value is not used
+    torch.testing.assert_close(step(obs, act.expand(2, 3, 4, 1, 6)),
+                               model.predict(obs, act.expand(2, 3, 4, 1, 6), ctx, sample=False), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="same number of dims"):
+        step(obs, act[0])
+    with pytest.raises(ValueError, match="one per env"):
+        model.planning_step(torch.randn(2, 1, 3, 1, 2))  # a context per candidate is not a per-env context
+    flat = CaDMWorldModel("pendulum", hidden=())
+    assert flat.planning_step(None) is None
+    out = imagined_returns(flat, flat.task, torch.randn(2, 3), torch.rand(2, 5, 4, 1))
+    assert out.shape == (2, 5) and torch.isfinite(out).all()

@@ -138,7 +138,7 @@ class _EnsembleDynamics(KeyedModule):
             mean = mean + torch.randn_like(mean) * torch.exp(0.5 * logvar)
         return self.task.obs_postproc(state, self.target_normalizer.denormalize(mean))
 
-    def planning_step(self, context: torch.Tensor | None = None, sample: bool = True) -> PlanningStep:
+    def planning_step(self, context: torch.Tensor | None = None, sample: bool = True) -> PlanningStep | None:
         """``predict`` for a context held fixed over many calls (one MPC plan), with the normalizers, the
         context term and the constant shifts folded into the first and last layers once (see
         :class:`~torchrl_cadm.modules.planning_step.PlanningStep`). Rebuild it after the model changes.
@@ -146,7 +146,13 @@ class _EnsembleDynamics(KeyedModule):
         Args:
             context: member-leading ``[E|1, B, 1, ..., 1, ctx]`` (one per env, and per member), or ``None``.
             sample: sample probabilistic members (``False``: their mean).
+
+        Returns:
+            the :class:`~torchrl_cadm.modules.planning_step.PlanningStep`, or ``None`` for a model without a hidden
+            layer (the planners then call :meth:`predict`).
         """
+        if len(self.net.layers) < 2:  # no hidden layer: nothing worth folding, the planners use predict
+            return None
         return PlanningStep(self, context, sample=sample)
 
     def normalized_target(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:

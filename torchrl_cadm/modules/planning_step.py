@@ -11,7 +11,7 @@ denormalizes the output. :class:`PlanningStep` does that work once per plan inst
   (``exp(logvar / 2) * s``) of probabilistic members.
 
 Each step is then ``obs_preproc``, one concatenation, one batched matmul per layer (the first batched over
-``E * B``), the activations and ``obs_postproc`` (one ``addcmul`` when the task's post-processing is
+``E * B``), the activations and ``obs_postproc`` (one select when the task's post-processing is
 ``obs * keep + pred``, which is checked on random probes at construction). The result equals ``predict`` up to
 float rounding, and with the same RNG state it draws the same noise.
 """
@@ -28,7 +28,8 @@ __all__ = ["PlanningStep", "folded_step"]
 
 def _postproc_keep(task, dim: int, like: torch.Tensor) -> torch.Tensor | None:
     """``keep`` if ``task.obs_postproc(obs, pred) == obs * keep + pred`` with ``keep`` in {0, 1} (checked on random
-    probes), else ``None``. Then one ``addcmul`` replaces the task's slicing and concatenation at every step."""
+    probes), else ``None`` (returned as a bool mask). Then one select replaces the task's slicing and concatenation
+    at every step."""
     if getattr(task, "target_dim", dim) != dim:
         return None
     zeros = like.new_zeros(1, dim)
@@ -42,7 +43,7 @@ def _postproc_keep(task, dim: int, like: torch.Tensor) -> torch.Tensor | None:
         ok = torch.equal(task.obs_postproc(obs, pred), obs * keep + pred)
     except (RuntimeError, ValueError, IndexError):
         return None
-    return keep[0] if ok else None
+    return keep[0].bool() if ok else None
 
 
 def _scale_shift(normalizer) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,8 +68,9 @@ class PlanningStep:
             without context (then ``B`` is read from the first step's input).
         sample: sample probabilistic members (``False``: their mean).
 
-    Call it with ``obs [E|1, B, *rows, obs_dim]`` and ``action [E|1, B, *rows, act_dim]`` (broadcastable views
-    are fine); it returns ``[E, B, *rows, obs_dim]``.
+    Call it with ``obs [E|1, B|1, *rows, obs_dim]`` and ``action [E|1, B|1, *rows, act_dim]`` with the same number
+    of dims (sizes of 1 and expanded views broadcast); it returns ``[E, B, *rows, obs_dim]``. Models without a hidden
+    layer have no planning step (``predict`` serves them).
 
     Example:
         >>> from torchrl_cadm.modules import CaDMWorldModel
@@ -82,6 +84,8 @@ class PlanningStep:
 
     def __init__(self, model, context: torch.Tensor | None, sample: bool = True):
         net = model.net
+        if len(net.layers) < 2:
+            raise ValueError("PlanningStep needs at least one hidden layer; use the model's predict for hidden=()")
         first, last = net.layers[0], net.layers[-1]
         e, t = model.ensemble_size, model.target_dim
         with torch.no_grad():
@@ -95,6 +99,9 @@ class PlanningStep:
             if model.context_dim:
                 if context is None:
                     raise ValueError(f"this model takes a context of width {model.context_dim}; got context=None")
+                if context.dim() < 3 or any(size != 1 for size in context.shape[2:-1]):
+                    raise ValueError(f"context must be member-leading [E or 1, B, 1, ..., 1, ctx] (one per env and "
+                                     f"member), got {tuple(context.shape)}")
                 ctx = context.reshape(context.shape[0], -1, context.shape[-1])
                 if ctx.shape[0] not in (1, e):
                     raise ValueError(f"context must be member-leading [E or 1, B, ..., ctx] with E={e}, "
@@ -142,7 +149,10 @@ class PlanningStep:
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         # no no_grad() wrapper (it costs more per call than a small step's elementwise work): the weights are
         # detached, and the planners call it under no_grad
-        return folded_step(self.spec, self.params_for(obs.shape[1]), obs, action)
+        if obs.dim() != action.dim() or obs.dim() < 3:
+            raise ValueError(f"obs and action must be [E|1, B, *rows, features] with the same number of dims, got "
+                             f"{tuple(obs.shape)} and {tuple(action.shape)}")
+        return folded_step(self.spec, self.params_for(max(obs.shape[1], action.shape[1])), obs, action)
 
 
 class StepSpec(NamedTuple):
@@ -202,6 +212,6 @@ def folded_step(spec: StepSpec, params: StepParams, obs: torch.Tensor, action: t
             out = torch.addcmul(mean, torch.randn_like(mean), noise_std)
         else:
             out = mean
-    if params.keep is not None:
-        return torch.addcmul(out, obs, params.keep)
+    if params.keep is not None:  # a select, not obs * keep: a non-finite obs in a dropped column stays dropped
+        return torch.where(params.keep, obs + out, out)
     return spec.task.obs_postproc(obs, out)

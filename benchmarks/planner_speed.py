@@ -43,7 +43,7 @@ from torchrl.modules.planners import CEMPlanner as StockCEMPlanner  # noqa: E402
 
 from torchrl_cadm.envs import get_task  # noqa: E402
 from torchrl_cadm.modules import CaDMWorldModel  # noqa: E402
-from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv, member_context  # noqa: E402
+from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv  # noqa: E402
 from torchrl_cadm.planners.rollout import particle_layout  # noqa: E402
 
 CONFIGS = {
@@ -139,16 +139,21 @@ def bench_config(name, spec, args, device):
         stock = StockCEMPlanner(stock_env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k)
         std1 = start_td(1, task.obs_dim, ctx_shape, device, particles=None if p == 1 else p, gen=gen)
         std1["context"] = td1["context"]
-        fns["ours_b1"] = lambda: planner(td1.clone())
         fns["stock_b1"] = lambda: torch_no_grad(stock, std1.clone())
-        fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, device, gen)
-        if compiled is not None:
-            fns["compiled_b1"] = lambda: compiled(td1.clone())
+        if b > 1:  # at B=1 the main variants already are the B=1 ones
+            fns["ours_b1"] = lambda: planner(td1.clone())
+            fns["floor_b1"] = floor_fn(model, 1, n, p, h, iters, device, gen)
+            if compiled is not None:
+                fns["compiled_b1"] = lambda: compiled(td1.clone())
     compile_s = {}
     for key in ("compiled", "compiled_b1"):  # the first call of each shape compiles: timed apart
         if key in fns:
             compile_s[key] = round(timed(fns[key], device), 1)
     rounds = round_times(fns, args.repeats, device)
+    if b == 1 and "stock_b1" in rounds:
+        for key in ("ours", "floor", "compiled"):
+            if key in rounds:
+                rounds[f"{key}_b1"] = rounds[key]
     t = {k: statistics.median(v) for k, v in rounds.items()}
     rows = b * n * p * h * iters
     out = {

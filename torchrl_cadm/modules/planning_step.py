@@ -30,8 +30,6 @@ def _postproc_keep(task, dim: int, like: torch.Tensor) -> torch.Tensor | None:
     """``keep`` if ``task.obs_postproc(obs, pred) == obs * keep + pred`` with ``keep`` in {0, 1} (checked on random
     probes), else ``None`` (returned as a bool mask). Then one select replaces the task's slicing and concatenation
     at every step."""
-    if getattr(task, "target_dim", dim) != dim:
-        return None
     zeros = like.new_zeros(1, dim)
     keep = task.obs_postproc(like.new_ones(1, dim), zeros)
     if keep.shape != (1, dim) or not bool(((keep == 0) | (keep == 1)).all()):
@@ -184,17 +182,16 @@ def folded_step(spec: StepSpec, params: StepParams, obs: torch.Tensor, action: t
     """One step of a :class:`PlanningStep` as a pure function of its spec and tensors (``torch.compile``-able).
 
     Args:
-        spec, params: from a :class:`PlanningStep` (``step.spec``, ``step.params(B)``).
-        obs: ``[E|1, B, *rows, obs_dim]``; action: ``[E|1, B, *rows, act_dim]`` (broadcastable views are fine).
+        spec, params: from a :class:`PlanningStep` (``step.spec``, ``step.params_for(B)``).
+        obs: ``[E|1, B|1, *rows, obs_dim]``; action: ``[E|1, B|1, *rows, act_dim]``, the same number of dims
+            (sizes of 1 and expanded views broadcast).
 
     Returns:
         ``[E, B, *rows, obs_dim]``.
     """
     e = spec.ensemble_size
-    if obs.dim() == action.dim():  # cheaper than torch.broadcast_shapes on this hot path
-        shape = (e, *(max(i, j) for i, j in zip(obs.shape[1:-1], action.shape[1:-1])))
-    else:
-        shape = (e, *torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1])[1:])
+    # obs and action have the same number of dims: broadcast by hand (cheaper than torch.broadcast_shapes here)
+    shape = (e, *(max(i, j) for i, j in zip(obs.shape[1:-1], action.shape[1:-1])))
     x = torch.cat([spec.task.obs_preproc(obs).expand(*shape, -1), action.expand(*shape, -1)], -1)
     h = torch.baddbmm(params.bias_in, x.reshape(params.w_in.shape[0], -1, x.shape[-1]), params.w_in)
     h = h.reshape(e, -1, h.shape[-1])

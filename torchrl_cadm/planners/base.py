@@ -65,7 +65,7 @@ class ShootingPlannerBase(MPCPlannerBase):
         self.register_buffer("_half", ((high - low) / 2).to(env.device), persistent=False)
         self._unit_bounds = bool((low == -1).all() and (high == 1).all())  # to_action is the identity
         self.batch_invariant_noise = batch_invariant_noise
-        self._plan_steps = None
+        self._plan_step = None  # set inside planning()
         self.compile = bool(compile)
         self.manual_seed(seed)
 
@@ -105,15 +105,9 @@ class ShootingPlannerBase(MPCPlannerBase):
 
     def returns(self, obs: torch.Tensor, actions: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
         """``[B, N]`` particle-mean returns of ``actions [B, N, H, A]`` (real units)."""
-        step = None
-        if self._plan_steps is not None and self.propagation == "ts_inf":  # inside planning(): one per plan
-            key = id(context)
-            if key not in self._plan_steps:
-                self._plan_steps[key] = (context, model_api.planning_step(self.model, context, sample=self.sample))
-            step = self._plan_steps[key][1]
         return imagined_returns(self.model, self.task, obs, actions, context, num_particles=self.num_particles,
                                 propagation=self.propagation, sample=self.sample, generator=self.generator,
-                                step=step, compile=self.compile)
+                                step=self._plan_step, compile=self.compile)
 
     # ------------------------------------------------------------------ TensorDict boundary
     def _episode_start(self, td: TensorDictBase, batch: int) -> torch.Tensor | None:
@@ -132,11 +126,12 @@ class ShootingPlannerBase(MPCPlannerBase):
         if self.uses_context:
             ctx = td.get(self.context_key)
             context = member_context(ctx.reshape(batch, *ctx.shape[len(lead):]), self.ensemble_size, batch)
-        self._plan_steps = {}  # the model's per-plan step, built on the first iteration (context and weights fixed)
+        # the model's planning step, once per plan (context and weights are fixed over the plan's iterations)
+        self._plan_step = model_api.planning_step(self.model, context, sample=self.sample)
         try:
             action = self.plan(obs, context, self._episode_start(td, batch))
         finally:
-            self._plan_steps = None
+            self._plan_step = None
         return action.reshape(*lead, self.action_dim)
 
     def plan(self, obs: torch.Tensor, context: torch.Tensor | None, episode_start: torch.Tensor | None):

@@ -167,3 +167,50 @@ def test_make_env_randomizes(name):
                 seen[p].add(round(v, 6))
     assert all(len(s) > 1 for s in seen.values())  # the physics changes across resets
     env.close()
+
+
+@pytest.mark.parametrize("domain,task_name", [("cheetah", "run"), ("walker", "walk"), ("walker", "stand"),
+                                              ("walker", "run")])
+def test_direct_stepper_equals_the_suite_step(domain, task_name):
+    """DMCDirectStepper (raw MjData, batched rewards) gives what the suite's own step gives, bit for bit, through
+    the suite's time limit, for randomized physics and strong random actions."""
+    from torchrl_cadm.envs.dmc_step import DMCDirectStepper, DMCLoopStepper
+
+    def handles():
+        out = [dmc.FlatDMControlEnv(domain, task_name) for _ in range(3)]
+        for i, h in enumerate(out):
+            h.set_seed(i)
+            h.reset()
+            h.model.body_mass[:] = h.nominal_body_mass * (0.5 + 0.4 * i)
+            h._env._step_limit = 7
+        return out
+
+    direct, loop = DMCDirectStepper(handles()), DMCLoopStepper(handles())
+    rng = np.random.default_rng(0)
+    ndim = direct.handles[0].action_spec.shape[-1]
+    for t in range(9):
+        commands = rng.uniform(-1, 1, size=(3, ndim)).astype(np.float32)
+        out_d, out_l = direct.step(commands), loop.step(commands)
+        for a, b in zip(out_d, out_l):
+            np.testing.assert_array_equal(a, b)
+        if out_d[3].any():  # the suite's time limit ends the episode (truncation) at step 7
+            assert t == 6 and out_d[3].all()
+            for i in range(3):
+                np.testing.assert_array_equal(direct.reset_sim(i), loop.reset_sim(i))
+            direct.after_reset([0, 1, 2])
+
+
+def test_direct_stepper_refuses_other_suite_tasks():
+    from torchrl_cadm.envs.dmc_step import DMCDirectStepper
+
+    hopper = [dmc.FlatDMControlEnv("hopper", "hop")]
+    assert not DMCDirectStepper.supports(hopper)
+    with pytest.raises(ValueError, match="cheetah-run and walker"):
+        DMCDirectStepper(hopper)
+
+
+def test_fused_dmc_tasks_use_the_direct_stepper():
+    from torchrl_cadm.envs.dmc_step import DMCDirectStepper
+
+    for name in ("dmc_cheetah_run", "dmc_walker_walk"):
+        assert isinstance(make_env(name, "train", num_envs=2, seed=0)._stepper, DMCDirectStepper)

@@ -157,9 +157,10 @@ def make_stepper(task: Task, handles, sims):
     from torchrl_cadm.envs.mujoco_tasks import MujocoTask
 
     if isinstance(task, DMCTask):
-        from torchrl_cadm.envs.dmc_step import DMCLoopStepper
+        from torchrl_cadm.envs.dmc_step import DMCDirectStepper, DMCLoopStepper
 
-        stepper, own_unstable = DMCLoopStepper(handles), MujocoTask.unstable
+        dmc_stepper = DMCDirectStepper if DMCDirectStepper.supports(handles) else DMCLoopStepper
+        stepper, own_unstable = dmc_stepper(handles), MujocoTask.unstable
     elif isinstance(task, MujocoTask) and MujocoBatchStepper.supports(sims):
         stepper, own_unstable = MujocoBatchStepper(sims), MujocoTask.unstable
     elif BatchedSimStepper.supports(sims):

@@ -1,1 +1,31 @@
-"""analysis"""
+"""Analysis tools: contexts against the physics (PCA / t-SNE, linear probes), prediction error against the
+physics parameter, open-loop rollouts, their figures, and ``python -m torchrl_cadm.analysis RUN_DIR``.
+
+See ``docs/analysis.md``.
+"""
+
+from torchrl_cadm.analysis.collect import TRANSITION_KEYS, collect_transitions, select_episodes
+from torchrl_cadm.analysis.contexts import (
+    ContextSamples,
+    collect_contexts,
+    contexts_from_data,
+    encode_contexts,
+    physics_columns,
+)
+from torchrl_cadm.analysis.projection import PCAResult, linear_probe_r2, pca, probe_physics, tsne
+
+__all__ = [
+    "TRANSITION_KEYS",
+    "ContextSamples",
+    "PCAResult",
+    "collect_contexts",
+    "collect_transitions",
+    "contexts_from_data",
+    "encode_contexts",
+    "linear_probe_r2",
+    "pca",
+    "physics_columns",
+    "probe_physics",
+    "select_episodes",
+    "tsne",
+]

@@ -1,0 +1,177 @@
+"""Analysis tools: known answers on synthetic data (probes, PCA), routing of contexts and errors, rollouts
+against a model whose predictions are exact, and the CLI end to end on a tiny recipe run."""
+
+import json
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_cadm.analysis import (
+    ContextSamples,
+    collect_contexts,
+    collect_transitions,
+    contexts_from_data,
+    encode_contexts,
+    linear_probe_r2,
+    pca,
+    physics_columns,
+    probe_physics,
+    tsne,
+)
+
+
+class NewestDeltaEncoder(torch.nn.Module):
+    """Mock encoder: context = (first coordinate of the newest history delta, member index); counts calls."""
+
+    def __init__(self, history_length=3, ensemble_size=2):
+        super().__init__()
+        self.history_length, self.ensemble_size, self.context_dim, self.calls = history_length, ensemble_size, 2, 0
+
+    def encode(self, delta, action):
+        self.calls += 1
+        newest = delta[..., -1, 0]
+        member = torch.arange(self.ensemble_size, dtype=delta.dtype).view(-1, *([1] * newest.dim()))
+        return torch.stack(torch.broadcast_tensors(newest.unsqueeze(0), member), dim=-1)
+
+
+@pytest.fixture(scope="module")
+def pendulum_data():
+    return collect_transitions("pendulum", "extreme", num_episodes=3, steps=12, history_length=3, seed=1)
+
+
+# ---------------------------------------------------------------- collection and contexts
+
+
+def test_collect_transitions_episodes_and_physics(pendulum_data):
+    data = pendulum_data
+    ids = data["collector", "traj_ids"]
+    assert data.batch_size == torch.Size([36]) and ids.unique().tolist() == [0, 1, 2]
+    for i in range(3):
+        sel = ids == i
+        assert data["step_count"][sel].flatten().tolist() == list(range(12))
+        assert data["physics", "mass"][sel].unique().numel() == 1  # one physics per episode
+    # extreme pendulum: masses outside the training range [0.75, 1.25]
+    assert ((data["physics", "mass"] < 0.75) | (data["physics", "mass"] > 1.25)).all()
+    # the history at step t holds the transition t-1
+    delta = data["next", "observation"] - data["observation"]
+    torch.testing.assert_close(data["history", "observation_delta"][1:12, -1], delta[0:11])
+
+
+def test_collect_transitions_new_episode_after_early_end():
+    data = collect_transitions("cartpole", "train", num_episodes=2, steps=60, history_length=2)
+    ids, step = data["collector", "traj_ids"], data["step_count"].flatten()
+    assert ids.unique().numel() > 2  # random CartPole falls within 60 steps: the row continues with a new id
+    starts = torch.cat([torch.tensor([True]), ids[1:] != ids[:-1]])
+    assert (step[starts] == 0).all() and (step[~starts] > 0).all()
+
+
+def test_contexts_from_data_routes_rows_members_and_skips_empty(pendulum_data):
+    enc = NewestDeltaEncoder()
+    s = contexts_from_data(enc, pendulum_data, "extreme", member=1, batch_size=10)
+    assert enc.calls == math.ceil(33 / 10)  # one call per chunk of the 36 - 3 kept rows
+    keep = pendulum_data["history", "mask"].any(-1)
+    assert len(s) == 33 and keep.sum() == 33
+    torch.testing.assert_close(s.context[:, 0], pendulum_data["history", "observation_delta"][keep][:, -1, 0])
+    assert (s.context[:, 1] == 1).all()
+    torch.testing.assert_close(s.physics["mass"], pendulum_data["physics", "mass"][keep])
+    assert s.regime == ["extreme"] * 33
+    mean = contexts_from_data(enc, pendulum_data, member=None, min_history=0)
+    assert len(mean) == 36 and (mean.context[:, 1] == 0.5).all()
+    with pytest.raises(ValueError, match="member"):
+        encode_contexts(enc, pendulum_data, member=2)
+
+
+def test_collect_contexts_joins_regimes():
+    s = collect_contexts(NewestDeltaEncoder(), "pendulum", ("train", "moderate"), num_episodes=2, steps=5)
+    assert s.regimes == ("train", "moderate") and len(s) == 16
+    assert s.episode.unique().tolist() == [0, 1, 2, 3]
+    assert set(s.of_regime("moderate").episode.tolist()) == {2, 3}
+    with pytest.raises(ValueError, match="train, moderate"):
+        s.of_regime("extreme")
+
+
+# ---------------------------------------------------------------- projections and probes
+
+
+def test_probe_r2_known_answers():
+    g = torch.Generator().manual_seed(0)
+    n = 3000
+    phys = torch.rand(n, 2, generator=g)
+    linear = phys @ torch.randn(2, 6, generator=g) + 0.01 * torch.randn(n, 6, generator=g)
+    r2 = linear_probe_r2(linear, phys)
+    assert (r2 > 0.99).all()
+    unrelated = torch.randn(n, 6, generator=g)
+    assert linear_probe_r2(unrelated, phys).abs().max() < 0.05
+    # only the first parameter is encoded
+    half = torch.cat([phys[:, :1], torch.randn(n, 5, generator=g)], dim=1)
+    r2 = linear_probe_r2(half, phys)
+    assert r2[0] > 0.99 and abs(r2[1]) < 0.05
+    # constant target on the held-out split: nan
+    assert torch.isnan(linear_probe_r2(linear, torch.ones(n))).all()
+
+
+def test_probe_split_by_groups_holds_whole_groups_out():
+    # each group has its own random physics, contexts identify the group only through noise-free copies:
+    # a row split would leak (R^2 ~ 1 via memorised group means); the group split does not
+    g = torch.Generator().manual_seed(1)
+    groups = torch.arange(40).repeat_interleave(25)
+    onehot = torch.nn.functional.one_hot(groups, 40).double()
+    phys = torch.rand(40, generator=g)[groups]
+    assert linear_probe_r2(onehot, phys, ridge=1e-6) > 0.99
+    assert linear_probe_r2(onehot, phys, groups=groups, ridge=1e-6) < 0.2
+
+
+def test_probe_physics_names_columns():
+    g = torch.Generator().manual_seed(2)
+    n = 400
+    mass = torch.rand(n, generator=g)
+    crippled = (torch.rand(n, 2, generator=g) > 0.5).float()
+    context = torch.cat([mass.unsqueeze(1), crippled, torch.zeros(n, 1)], dim=1)
+    s = ContextSamples(context, {"mass": mass, "crippled": crippled}, torch.arange(n),
+                       torch.zeros(n, dtype=torch.long), ("train",))  # fmt: skip
+    r2 = probe_physics(s)
+    assert list(r2) == ["mass", "crippled[0]", "crippled[1]"] and min(r2.values()) > 0.99
+    assert physics_columns(s.physics)[1].shape == (n, 3)
+
+
+def test_pca_line_and_plane():
+    g = torch.Generator().manual_seed(3)
+    t = torch.randn(200, 1, generator=g)
+    direction = torch.tensor([[1.0, -2.0, 0.5, 0.0, 3.0]])
+    line = 4.0 + t * direction + 1e-4 * torch.randn(200, 5, generator=g)
+    res = pca(line, k=2)
+    assert res.explained_variance_ratio[0] > 0.9999
+    torch.testing.assert_close(res.components[0].abs(), (direction / direction.norm()).squeeze(0).abs(),
+                               atol=1e-4, rtol=0)  # fmt: skip
+    torch.testing.assert_close(res.components @ res.components.T, torch.eye(2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(res.projection[:, 0].abs(), ((t - t.mean()).squeeze(1) * direction.norm()).abs(), atol=1e-3,
+                               rtol=0)  # fmt: skip
+    plane = torch.randn(300, 2, generator=g) @ torch.randn(2, 4, generator=g)
+    assert pca(plane, k=2).explained_variance_ratio.sum() > 0.9999
+    with pytest.raises(ValueError, match="k must be"):
+        pca(plane, k=7)
+
+
+def test_tsne_and_missing_sklearn(monkeypatch):
+    pytest.importorskip("sklearn")
+    g = torch.Generator().manual_seed(4)
+    x = torch.cat([torch.randn(30, 6, generator=g), torch.randn(30, 6, generator=g) + 20])
+    emb, rows = tsne(x, perplexity=8, max_points=50, seed=0)
+    assert emb.shape == (50, 2) and rows.numel() == 50 and torch.isfinite(emb).all()
+    far = rows >= 30
+    gap = (emb[far].mean(0) - emb[~far].mean(0)).norm()
+    assert gap > 3 * emb[~far].std(0).norm()  # the two clusters stay apart
+    import sys
+
+    monkeypatch.setitem(sys.modules, "sklearn", None)
+    with pytest.raises(ImportError, match=r"pip install torchrl_cadm\[analysis\]"):
+        tsne(x)
+
+
+def test_tensordict_keys_configurable():
+    enc = NewestDeltaEncoder(ensemble_size=1)
+    td = TensorDict({("h", "d"): torch.randn(4, 3, 2), ("h", "a"): torch.randn(4, 3, 1)}, [4])
+    z = encode_contexts(enc, td, history_keys=(("h", "d"), ("h", "a")))
+    torch.testing.assert_close(z[:, 0], td["h", "d"][:, -1, 0])

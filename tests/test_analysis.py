@@ -175,3 +175,125 @@ def test_tensordict_keys_configurable():
     td = TensorDict({("h", "d"): torch.randn(4, 3, 2), ("h", "a"): torch.randn(4, 3, 1)}, [4])
     z = encode_contexts(enc, td, history_keys=(("h", "d"), ("h", "a")))
     torch.testing.assert_close(z[:, 0], td["h", "d"][:, -1, 0])
+
+
+# ---------------------------------------------------------------- prediction errors and rollouts
+from torchrl_cadm.analysis.prediction import bin_errors, episode_errors, k_step_prediction_error  # noqa: E402
+from torchrl_cadm.analysis.rollouts import compare_rollout, open_loop  # noqa: E402
+from torchrl_cadm.training.fit import one_step_prediction_error  # noqa: E402
+
+
+def drift_episodes(num=4, steps=8, k=2, seed=0):
+    """s_{t+1} = s_t + a_t + p (p = 0.1 (g + 1) in episode g), 1-d, with a right-aligned K-step history."""
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for ep in range(num):
+        p = 0.1 * (ep + 1)
+        a = torch.rand(steps, 1, generator=g) - 0.5
+        s = torch.cat([torch.zeros(1, 1), (a + p).cumsum(0)])
+        delta = torch.zeros(steps, k, 1)
+        hist_a = torch.zeros(steps, k, 1)
+        mask = torch.zeros(steps, k, dtype=torch.bool)
+        for t in range(steps):
+            for j in range(1, min(t, k) + 1):
+                delta[t, k - j], hist_a[t, k - j], mask[t, k - j] = s[t - j + 1] - s[t - j], a[t - j], True
+        rows.append(TensorDict({"observation": s[:-1], "action": a, ("next", "observation"): s[1:],
+                                ("history", "observation_delta"): delta, ("history", "action"): hist_a,
+                                ("history", "mask"): mask, ("physics", "mass"): torch.full((steps,), p),
+                                ("collector", "traj_ids"): torch.full((steps,), ep)}, [steps]))  # fmt: skip
+    return torch.cat(rows)
+
+
+class DriftModel(torch.nn.Module):
+    """s' = s + a + context[0] + offset[member]: exact for member 0 with the right context."""
+
+    def __init__(self, offsets=(0.0, 0.5)):
+        super().__init__()
+        self.register_buffer("offsets", torch.tensor(offsets))
+        self.ensemble_size, self.context_dim = len(offsets), 1
+
+    def predict(self, obs, action, context=None, sample=True):
+        shift = self.offsets.view(-1, *([1] * (obs.dim() - 1)))
+        return obs + action + (0 if context is None else context[..., :1]) + shift
+
+
+class DriftEncoder(torch.nn.Module):
+    """Context = newest delta - newest action (= p once one transition was seen, else 0)."""
+
+    history_length, ensemble_size, context_dim = 2, 1, 1
+
+    def encode(self, delta, action):
+        return (delta[..., -1, :] - action[..., -1, :]).unsqueeze(0)
+
+
+def test_one_step_error_member_and_reduction():
+    data, enc = drift_episodes(), DriftEncoder()
+    p = data["physics", "mass"]
+    first = data["history", "mask"].sum(-1) == 0
+    expected0 = torch.where(first, p.pow(2), torch.zeros_like(p))  # no context at an episode's first step
+    torch.testing.assert_close(one_step_prediction_error(DriftModel(), data, enc, member=0), expected0)
+    torch.testing.assert_close(one_step_prediction_error(DriftModel(), data, enc, member=1),
+                               torch.where(first, (p - 0.5).pow(2), torch.full_like(p, 0.25)))  # fmt: skip
+    mean = one_step_prediction_error(DriftModel(), data, enc)  # ensemble mean: offset 0.25
+    torch.testing.assert_close(mean, torch.where(first, (p - 0.25).pow(2), torch.full_like(p, 0.0625)))
+    assert one_step_prediction_error(DriftModel(), data, enc, reduction="none").shape == (32, 1)
+    with pytest.raises(ValueError, match="mean, none"):
+        one_step_prediction_error(DriftModel(), data, enc, reduction="sum")
+
+
+def test_k_step_error_known_answer():
+    data, model = drift_episodes(), DriftModel(offsets=(0.0,))
+    p = data["physics", "mass"]
+    for k in (1, 3):
+        err, start = k_step_prediction_error(model, data, None, horizon=k, batch_size=5)
+        assert start.numel() == 4 * (8 - k + 1)
+        torch.testing.assert_close(err, (k * p[start]).pow(2))  # without context the drift p adds up
+    err, start = k_step_prediction_error(model, data, DriftEncoder(), horizon=3)
+    has_context = data["history", "mask"][start].any(-1)
+    torch.testing.assert_close(err, torch.where(has_context, 0.0, (3 * p[start]).pow(2)))
+
+
+def test_episode_errors_and_bins_against_parameter():
+    data, model = drift_episodes(), DriftModel(offsets=(0.0,))
+    res = episode_errors(model, data, None, horizons=(1, 2), regime="moderate")
+    p = torch.tensor([0.1, 0.2, 0.3, 0.4])
+    torch.testing.assert_close(res.physics["mass"], p)
+    torch.testing.assert_close(res.error[1], p.pow(2))
+    torch.testing.assert_close(res.error[2], (2 * p).pow(2))
+    assert res.count[2].tolist() == [7] * 4 and res.rows()[0]["regime"] == "moderate"
+    b = bin_errors(res.physics["mass"], res.error[1])
+    torch.testing.assert_close(torch.tensor(b["mean"]), p.pow(2))
+    b2 = bin_errors(res.physics["mass"], res.error[1], bins=[0.0, 0.25, 0.5])
+    assert b2["count"] == [2, 2] and b2["center"] == [0.125, 0.375]
+    assert bin_errors(torch.tensor([1.0, 2.0]), torch.tensor([float("nan"), 1.0]))["count"] == [1]
+
+
+def test_open_loop_and_compare_rollout():
+    data, model = drift_episodes(), DriftModel()
+    out = open_loop(model, torch.zeros(3, 1), torch.ones(3, 4, 1), torch.full((1, 3, 1), 0.1))
+    torch.testing.assert_close(out[0, :, :, 0], torch.tensor([1.1, 2.2, 3.3, 4.4]).expand(3, 4))
+    torch.testing.assert_close(out[1] - out[0], 0.5 * torch.arange(1.0, 5.0).view(1, 4, 1).expand(3, 4, 1))
+    exact = compare_rollout(DriftModel((0.0,)), data, DriftEncoder(), episode=2, start=1)
+    assert exact.start == 1 and exact.error.shape == (7,) and exact.true.shape == (8, 1)
+    torch.testing.assert_close(exact.predicted[0], exact.true)
+    assert exact.error.abs().max() < 1e-10 and exact.physics["mass"] == pytest.approx(0.3)
+    blind = compare_rollout(DriftModel((0.0,)), data, None, episode=2, horizon=5)
+    torch.testing.assert_close(blind.error, (0.3 * torch.arange(1.0, 6.0)).pow(2))
+    with pytest.raises(ValueError, match="horizon"):
+        compare_rollout(DriftModel((0.0,)), data, None, episode=2, start=6, horizon=3)
+    with pytest.raises(ValueError, match="no episode 9"):
+        compare_rollout(DriftModel((0.0,)), data, None, episode=9)
+
+
+def test_k_step_paths_agree_on_a_real_model(pendulum_data):
+    from torchrl_cadm.modules import CaDMWorldModel, ContextEncoder
+
+    torch.manual_seed(0)
+    model = CaDMWorldModel("pendulum", context_dim=2, ensemble_size=3, hidden=(8,))
+    enc = ContextEncoder(3, 1, 3, context_dim=2, hidden=(8,), ensemble_size=3)
+    one, _ = k_step_prediction_error(model, pendulum_data, enc, horizon=1)
+    roll = compare_rollout(model, pendulum_data, enc, episode=1, start=4, horizon=3)
+    ep1 = (pendulum_data["collector", "traj_ids"] == 1).nonzero().squeeze(1)
+    torch.testing.assert_close(roll.error[0], one[ep1[4]])  # the two code paths give the same first step
+    two, start = k_step_prediction_error(model, pendulum_data, enc, horizon=2)
+    torch.testing.assert_close(roll.error[1], two[start == ep1[4]][0])

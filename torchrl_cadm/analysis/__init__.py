@@ -12,17 +12,26 @@ from torchrl_cadm.analysis.contexts import (
     encode_contexts,
     physics_columns,
 )
+from torchrl_cadm.analysis.prediction import EpisodeErrors, bin_errors, episode_errors, k_step_prediction_error
 from torchrl_cadm.analysis.projection import PCAResult, linear_probe_r2, pca, probe_physics, tsne
+from torchrl_cadm.analysis.rollouts import RolloutComparison, compare_rollout, open_loop
 
 __all__ = [
     "TRANSITION_KEYS",
     "ContextSamples",
+    "EpisodeErrors",
     "PCAResult",
+    "RolloutComparison",
+    "bin_errors",
     "collect_contexts",
     "collect_transitions",
+    "compare_rollout",
     "contexts_from_data",
     "encode_contexts",
+    "episode_errors",
+    "k_step_prediction_error",
     "linear_probe_r2",
+    "open_loop",
     "pca",
     "physics_columns",
     "probe_physics",

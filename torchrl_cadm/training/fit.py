@@ -235,10 +235,13 @@ def one_step_prediction_error(
     next_observation_key: NestedKey = ("next", "observation"),
     history_keys: tuple[NestedKey, NestedKey] = HISTORY_KEYS[:2],
     batch_size: int = 4096,
+    member: int | None = None,
+    reduction: str = "mean",
 ) -> torch.Tensor:
     """Per-transition one-step error of the (mean) prediction in raw units: ``[N]`` MSE over state dims.
 
-    The context of each transition comes from its own stored history; ensemble members are averaged.
+    The context of each transition comes from its own stored history; ensemble members are averaged
+    (or one is chosen with ``member``).
 
     Args:
         forward_model: a ``CaDMWorldModel`` (``predict``).
@@ -246,11 +249,18 @@ def one_step_prediction_error(
         context_encoder: the model's encoder (``None`` for context-free models).
         observation_key, action_key, next_observation_key, history_keys: tensordict keys.
         batch_size: rows per forward pass.
+        member: ``None`` (default): the error of the ensemble-mean prediction; an index: that member's.
+        reduction: ``"mean"`` (default): ``[N]`` mean over state dims; ``"none"``: ``[N, obs_dim]`` squared errors.
 
     Example:
         >>> # err = one_step_prediction_error(loss.forward_model, test_data, loss.context_encoder)
         >>> # err.mean()
     """
+    if reduction not in ("mean", "none"):
+        raise ValueError(f"unknown reduction {reduction!r}; valid reductions: mean, none")
+    size = int(getattr(forward_model, "ensemble_size", 1))
+    if member is not None and not 0 <= member < size:
+        raise ValueError(f"member must be None or in [0, {size}), got {member}")
     errors = []
     device = _device(forward_model)
     for chunk in data.reshape(-1).to(device).split(batch_size):
@@ -260,6 +270,8 @@ def one_step_prediction_error(
         if context_encoder is not None:
             delta, hist_action = (chunk.get(k) for k in history_keys)
             context = context_encoder.encode(delta, hist_action.to(delta.dtype))
-        pred = forward_model.predict(obs.unsqueeze(0), action.unsqueeze(0), context, sample=False).mean(0)
-        errors.append((pred - next_obs).pow(2).mean(-1))
+        pred = forward_model.predict(obs.unsqueeze(0), action.unsqueeze(0), context, sample=False)
+        pred = pred.mean(0) if member is None else pred[member]
+        sq = (pred - next_obs).pow(2)
+        errors.append(sq.mean(-1) if reduction == "mean" else sq)
     return torch.cat(errors)

@@ -1,0 +1,392 @@
+"""What each model-free method feeds its policy and value networks: one TensorDict module per method.
+
+Every module reads the env's tensordict (``"observation"`` and the history keys written by
+:class:`~torchrl_cadm.envs.TransitionHistory`) and writes one flat vector under ``out_key`` (default
+``"policy_input"``): the task's pre-processed observation, then the method's conditioning.
+
+======================  ===================================================================================
+method                  policy input
+======================  ===================================================================================
+``ppo``                 ``obs_preproc(obs)``                                          (:class:`ObservationInput`)
+``stacked_ppo``         ``obs_preproc(obs)``, the K history deltas, the K history actions (:class:`StackedHistoryInput`)
+``ppo_cadm``            ``obs_preproc(obs)``, the context of a frozen, pretrained CaDM encoder (:class:`CaDMContextInput`)
+``ppo_pc``              ``obs_preproc(obs)``, a sample of a PEARL-style posterior over a latent context
+                        (:class:`ProbabilisticContextInput`), trained through the PPO loss plus ``beta * KL``
+======================  ===================================================================================
+
+The raw (unlearned) features are normalized with running statistics (:class:`RunningNormalizer`, updated by
+:meth:`PolicyInput.update_normalizer` once per collected batch); the CaDM context and the PC latent are used as
+they are. The true physics parameters (``("physics", name)``) are never read.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_cadm.envs import get_task
+    >>> task = get_task("pendulum")
+    >>> td = TensorDict({"observation": torch.randn(4, 3),
+    ...                  ("history", "observation_delta"): torch.randn(4, 10, 3),
+    ...                  ("history", "action"): torch.randn(4, 10, 1),
+    ...                  ("history", "mask"): torch.ones(4, 10, dtype=torch.bool)}, [4])
+    >>> [make_conditioning(m, task, history_length=10)(td.clone())["policy_input"].shape[-1]
+    ...  for m in ("ppo", "stacked_ppo", "ppo_pc")]
+    [3, 43, 13]
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType
+from tensordict.nn.probabilistic import interaction_type
+from tensordict.utils import NestedKey
+from torch import nn
+
+from torchrl_cadm.modelfree.normalization import RunningNormalizer
+from torchrl_cadm.modules._keys import KeyedModule
+
+#: the model-free methods and the module that builds each one's policy input
+CONDITIONINGS = ("ppo", "stacked_ppo", "ppo_cadm", "ppo_pc")
+_DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
+
+
+class PolicyInput(KeyedModule):
+    """Base class: ``out = cat(normalize(cat(raw features)), learned / pretrained features)``.
+
+    Subclasses implement :meth:`raw_features` (normalized with running statistics) and optionally
+    :meth:`extra_features` (used as they are) and set :attr:`extra_dim`.
+
+    Args:
+        task: the :class:`~torchrl_cadm.envs.Task` (its ``obs_preproc``, ``obs_dim``, ``action_dim``).
+        normalize: keep running statistics of the raw features (``False``: identity).
+        observation_key, delta_key, action_key, mask_key, out_key: tensordict keys (also settable with
+            ``set_keys(observation=..., observation_delta=..., action=..., mask=..., policy_input=...)``).
+    """
+
+    extra_dim = 0
+
+    def __init__(self, task, *, normalize: bool = True, observation_key: NestedKey = "observation",
+                 delta_key: NestedKey = ("history", "observation_delta"), action_key: NestedKey = ("history", "action"),
+                 mask_key: NestedKey = ("history", "mask"), out_key: NestedKey = "policy_input"):
+        super().__init__()
+        self.task = task
+        self.obs_dim, self.action_dim = int(task.obs_dim), int(task.action_dim)
+        self.proc_obs_dim = int(task.proc_obs_dim)
+        self._init_keys(observation=observation_key, observation_delta=delta_key, action=action_key, mask=mask_key,
+                        policy_input=out_key)
+        self.normalizer = RunningNormalizer(self.raw_dim, enabled=normalize)
+
+    uses_history = False
+
+    def _key_lists(self):
+        ins = [self._keys["observation"]]
+        if self.uses_history:
+            ins += [self._keys["observation_delta"], self._keys["action"], self._keys["mask"]]
+        return ins, [self._keys["policy_input"]]
+
+    @property
+    def raw_dim(self) -> int:
+        """Width of the normalized part."""
+        return self.proc_obs_dim
+
+    @property
+    def input_dim(self) -> int:
+        """Width of the policy input written under ``out_key``."""
+        return self.raw_dim + self.extra_dim
+
+    def raw_features(self, td: TensorDictBase) -> torch.Tensor:
+        """``[*B, raw_dim]``: the pre-processed observation (subclasses append history features)."""
+        return self.task.obs_preproc(td.get(self._keys["observation"]))
+
+    def extra_features(self, td: TensorDictBase) -> torch.Tensor | None:
+        """``[*B, extra_dim]`` features used without normalization, or ``None``."""
+        return None
+
+    @torch.no_grad()
+    def update_normalizer(self, td: TensorDictBase) -> None:
+        """Merge the raw features of a collected batch ``td`` into the running statistics."""
+        self.normalizer.update(self.raw_features(td))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x = self.normalizer(self.raw_features(tensordict))
+        extra = self.extra_features(tensordict)
+        if extra is not None:
+            x = torch.cat([x, extra.to(x.dtype)], dim=-1)
+        tensordict.set(self._keys["policy_input"], x)
+        return tensordict
+
+
+class ObservationInput(PolicyInput):
+    """Plain PPO: the policy sees the pre-processed observation only.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> ObservationInput(get_task("cartpole")).input_dim
+        4
+    """
+
+
+class StackedHistoryInput(PolicyInput):
+    """Stacked PPO: the observation, then the K past transitions flattened (K deltas, then K actions, oldest first).
+
+    Empty history slots (the first K steps of an episode) are the history transform's zeros.
+
+    Args:
+        task: the task.
+        history_length: K (the env's ``history_length``; the paper stacks 10).
+        **kwargs: as :class:`PolicyInput`.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> StackedHistoryInput(get_task("pendulum"), history_length=10).input_dim
+        43
+    """
+
+    uses_history = True
+
+    def __init__(self, task, history_length: int, **kwargs):
+        if history_length < 1:
+            raise ValueError(f"stacked_ppo needs history_length >= 1, got {history_length}")
+        self.history_length = int(history_length)
+        super().__init__(task, **kwargs)
+
+    @property
+    def raw_dim(self) -> int:
+        return self.proc_obs_dim + self.history_length * (self.obs_dim + self.action_dim)
+
+    def raw_features(self, td: TensorDictBase) -> torch.Tensor:
+        obs = super().raw_features(td)
+        delta = td.get(self._keys["observation_delta"]).flatten(-2)
+        action = td.get(self._keys["action"]).to(obs.dtype).flatten(-2)
+        return torch.cat([obs, delta, action], dim=-1)
+
+
+class CaDMContextInput(PolicyInput):
+    """PPO + CaDM: the observation, then the context of a pretrained CaDM encoder, frozen (no gradient into it).
+
+    The encoder (a :class:`~torchrl_cadm.modules.ContextEncoder`, e.g. from :func:`load_cadm_encoder`) reads the
+    same history keys; with an ensemble of encoders member 0's context is used (the original takes ``context[0]``).
+    Its parameters are set to ``requires_grad=False`` and it is always called under ``torch.no_grad()``.
+
+    Args:
+        task: the task.
+        encoder: the pretrained encoder (``encode(delta, action) -> [E, *B, context_dim]``).
+        **kwargs: as :class:`PolicyInput`.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> from torchrl_cadm.modules import ContextEncoder
+        >>> m = CaDMContextInput(get_task("pendulum"), ContextEncoder(3, 1, history_length=10))
+        >>> m.input_dim, any(p.requires_grad for p in m.encoder.parameters())
+        (13, False)
+    """
+
+    uses_history = True
+
+    def __init__(self, task, encoder: nn.Module, **kwargs):
+        super().__init__(task, **kwargs)
+        self.encoder = encoder.requires_grad_(False).eval()
+        self.extra_dim = int(encoder.context_dim)
+        self.history_length = int(encoder.history_length)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.encoder.eval()  # frozen: never in training mode
+        return self
+
+    def extra_features(self, td: TensorDictBase) -> torch.Tensor:
+        with torch.no_grad():
+            z = self.encoder.encode(td.get(self._keys["observation_delta"]), td.get(self._keys["action"]).float())
+        return z[0]
+
+
+class ProbabilisticContextInput(PolicyInput):
+    """PPO + PC (PEARL-style): a latent context inferred from the K past transitions, trained by the PPO loss.
+
+    Each history transition ``j`` (its state ``s_j`` rebuilt from the current observation and the later deltas, its
+    action, its delta) is encoded independently by an MLP into a Gaussian factor ``N(mu_j, sigma_j^2)``; the
+    posterior is their product over the real (masked-in) slots, ``sigma^2 = 1 / sum_j sigma_j^-2``,
+    ``mu = sigma^2 sum_j mu_j sigma_j^-2`` (permutation invariant; the prior ``N(0, I)`` where no slot is real).
+    The policy sees ``z = mu + sigma * eps`` (reparameterized). Collection draws a fresh ``eps`` per step and writes
+    it under ``noise_key``; inside :meth:`reusing_noise` (the PPO update) the stored ``eps`` is reused, so the
+    log-probability ratio compares the same ``z`` function (a state without stored noise, e.g. GAE's next states,
+    gets ``z = mu``); under a deterministic interaction type (evaluation)
+    ``z = mu``. :meth:`kl` gives ``KL(q(z | history) || N(0, I))`` per sample (the recipe adds ``beta`` times its mean
+    as ``loss_kl``).
+
+    Args:
+        task: the task.
+        history_length: K.
+        latent_dim: width of ``z`` (10 in the paper).
+        hidden: encoder hidden widths ((256, 128, 64) in the paper).
+        noise_key: where the sampling noise is stored.
+        **kwargs: as :class:`PolicyInput`.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> pc = ProbabilisticContextInput(get_task("pendulum"), history_length=10, hidden=(32,))
+        >>> pc.input_dim, pc.extra_dim
+        (13, 10)
+    """
+
+    uses_history = True
+
+    def __init__(self, task, history_length: int, latent_dim: int = 10, hidden: Sequence[int] = (256, 128, 64),
+                 noise_key: NestedKey = ("pc", "noise"), min_std: float = 1e-3, **kwargs):
+        if history_length < 1 or latent_dim < 1:
+            raise ValueError(f"ppo_pc needs history_length >= 1 and latent_dim >= 1, got {history_length}, "
+                             f"{latent_dim}")
+        super().__init__(task, **kwargs)
+        self.history_length, self.extra_dim, self.min_std = int(history_length), int(latent_dim), float(min_std)
+        self._keys["noise"] = noise_key if isinstance(noise_key, (str, tuple)) else tuple(noise_key)
+        width = 2 * self.obs_dim + self.action_dim
+        layers, last = [], width
+        for h in hidden:
+            layers += [nn.Linear(last, h), nn.ReLU()]
+            last = h
+        layers.append(nn.Linear(last, 2 * self.extra_dim))
+        self.encoder = nn.Sequential(*layers)
+        self.transition_normalizer = RunningNormalizer(width, enabled=self.normalizer.enabled)
+        self._reuse_noise = False
+        self._last_kl = None
+
+    @contextlib.contextmanager
+    def reusing_noise(self):
+        """Within this block the stored ``eps`` (if present) is reused instead of drawing a new one."""
+        previous, self._reuse_noise = self._reuse_noise, True
+        try:
+            yield self
+        finally:
+            self._reuse_noise, self._last_kl = previous, None
+
+    def transitions(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``([*B, K, 2 obs_dim + act_dim], mask [*B, K])``: each slot's ``(s_j, a_j, s_{j+1} - s_j)``."""
+        obs = td.get(self._keys["observation"])
+        delta = td.get(self._keys["observation_delta"])
+        action = td.get(self._keys["action"]).to(delta.dtype)
+        # s_j = s_t - (delta_j + ... + delta_{K-1}): reverse cumulative sum of the deltas
+        later = delta.flip(-2).cumsum(-2).flip(-2)
+        states = obs.unsqueeze(-2) - later
+        mask = td.get(self._keys["mask"]).to(torch.bool)
+        return torch.cat([states, action, delta], dim=-1), mask
+
+    @torch.no_grad()
+    def update_normalizer(self, td: TensorDictBase) -> None:
+        super().update_normalizer(td)
+        x, mask = self.transitions(td)
+        self.transition_normalizer.update(x[mask])
+
+    def posterior(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mu, sigma)`` of the product of the per-transition Gaussian factors, each ``[*B, latent_dim]``."""
+        x, mask = self.transitions(td)
+        out = self.encoder(self.transition_normalizer(x))
+        mu_j, raw = out.chunk(2, dim=-1)
+        var_j = nn.functional.softplus(raw) + self.min_std**2
+        precision_j = mask.unsqueeze(-1).to(var_j.dtype) / var_j
+        precision = precision_j.sum(-2)
+        any_real = mask.any(-1, keepdim=True)
+        var = torch.where(any_real, 1.0 / precision.clamp_min(1e-12), torch.ones_like(precision))
+        mu = torch.where(any_real, var * (precision_j * mu_j).sum(-2), torch.zeros_like(precision))
+        return mu, var.sqrt()
+
+    @staticmethod
+    def _kl(mu: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return 0.5 * (mu**2 + sigma**2 - 1.0 - 2.0 * sigma.log()).sum(-1)
+
+    def kl(self, td: TensorDictBase) -> torch.Tensor:
+        """``KL(N(mu, sigma^2) || N(0, I))`` per sample, ``[*B]``."""
+        return self._kl(*self.posterior(td))
+
+    def pop_kl(self) -> torch.Tensor | None:
+        """The per-sample KL of the last forward inside :meth:`reusing_noise` (with its graph), then forget it.
+
+        The PPO update reads it right after the loss forward, so the posterior is computed once for the policy and
+        the KL term instead of twice."""
+        kl, self._last_kl = self._last_kl, None
+        return kl
+
+    def extra_features(self, td: TensorDictBase) -> torch.Tensor:
+        mu, sigma = self.posterior(td)
+        if self._reuse_noise and torch.is_grad_enabled():
+            self._last_kl = self._kl(mu, sigma)
+        if interaction_type() in _DETERMINISTIC and not self._reuse_noise:
+            return mu
+        if self._reuse_noise:
+            eps = td.get(self._keys["noise"], None)
+            return mu if eps is None else mu + sigma * eps  # no stored noise (GAE's next states): the mean
+        eps = torch.randn_like(mu)
+        td.set(self._keys["noise"], eps)
+        return mu + sigma * eps
+
+
+def make_conditioning(method: str, task, *, history_length: int = 10, encoder: nn.Module | None = None,
+                      normalize: bool = True, latent_dim: int = 10, hidden: Sequence[int] = (256, 128, 64),
+                      out_key: NestedKey = "policy_input") -> PolicyInput:
+    """The policy-input module of a model-free ``method`` (one of :data:`CONDITIONINGS`).
+
+    Args:
+        method: ``"ppo"``, ``"stacked_ppo"``, ``"ppo_cadm"`` or ``"ppo_pc"``.
+        task: the task.
+        history_length: K of the env's history (stacked and PC).
+        encoder: the pretrained CaDM encoder (``ppo_cadm`` only; see :func:`load_cadm_encoder`).
+        normalize: running normalization of the raw features.
+        latent_dim, hidden: the PC encoder's latent width and hidden widths.
+        out_key: where the policy input is written.
+
+    Raises:
+        ValueError: for an unknown method (listing the valid ones) or ``ppo_cadm`` without an encoder.
+    """
+    common = dict(normalize=normalize, out_key=out_key)
+    if method == "ppo":
+        return ObservationInput(task, **common)
+    if method == "stacked_ppo":
+        return StackedHistoryInput(task, history_length, **common)
+    if method == "ppo_cadm":
+        if encoder is None:
+            raise ValueError("ppo_cadm needs a pretrained CaDM encoder (context.cadm_run_dir=<a cadm run directory>)")
+        return CaDMContextInput(task, encoder, **common)
+    if method == "ppo_pc":
+        return ProbabilisticContextInput(task, history_length, latent_dim=latent_dim, hidden=hidden, **common)
+    raise ValueError(f"unknown model-free method {method!r}; valid methods: {', '.join(CONDITIONINGS)}")
+
+
+def load_cadm_encoder(run_dir: str, task_name: str | None = None, device: str | torch.device = "cpu") -> nn.Module:
+    """The trained context encoder of a model-based CaDM run directory (``cadm_vanilla`` / ``cadm_pets`` recipes).
+
+    Rebuilds the run's modules from its ``config.yaml`` and loads its last ``checkpoint.pt``.
+
+    Args:
+        run_dir: the model-based run directory.
+        task_name: if given, the run must be on this task.
+        device: where to load it.
+
+    Raises:
+        ValueError: when the directory is not a run, its method has no CaDM context encoder, or its task differs.
+    """
+    import os
+
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.training import checkpoint as ckpt
+    from torchrl_cadm.training import run_dir as rd
+    from torchrl_cadm.training.config import resolve_config
+    from torchrl_cadm.training.methods import get_method
+
+    try:
+        cfg = rd.load_config(run_dir)
+    except FileNotFoundError as err:
+        raise ValueError(f"context.cadm_run_dir={run_dir!r}: {err}") from None
+    cfg.update(resume=None, run_dir=None, device=str(device))
+    cfg = resolve_config(cfg)
+    spec = get_method(cfg["method"])
+    if spec.encoder != "context":
+        raise ValueError(f"{run_dir!r} is a {cfg['method']!r} run, which has no CaDM context encoder; use a run of "
+                         f"cadm_vanilla or cadm_pets")
+    if task_name is not None and cfg["task"] != task_name:
+        raise ValueError(f"{run_dir!r} was trained on {cfg['task']!r}, not on {task_name!r}")
+    parts = spec.build(spec, get_task(cfg["task"]), cfg)
+    state = ckpt.load_checkpoint(os.path.join(run_dir, ckpt.CHECKPOINT_NAME), device)
+    for name, module in parts.modules.items():
+        module.load_state_dict(state["models"][name])
+    return parts.encoder.to(device)

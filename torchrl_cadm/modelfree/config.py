@@ -1,0 +1,178 @@
+"""The PPO recipe's configuration: schema and defaults, the paper's values, and validation before any work.
+
+A config is a nested dict (what hydra gives after ``OmegaConf.to_container``; ``recipes/config/ppo.yaml`` mirrors
+:data:`PPO_DEFAULTS`) with top-level ``method, seed, device, resume, run_dir, logger, progress, threads`` (the
+model-based recipes' names) and the groups ``env``, ``collector``, ``optim``, ``loss``, ``networks``,
+``context`` and ``eval`` (TorchRL sota-implementations style). The defaults are the paper's except
+``collector.total_frames`` (200k, a laptop budget; the paper trains 5M frames, 0.5M on CartPole) and
+``eval.episodes_per_corner`` (5).
+
+Example:
+    >>> cfg = resolve_ppo_config({"method": "stacked_ppo", "env": {"task": "cartpole"}})
+    >>> cfg["optim"]["lr"], ppo_departures(cfg)[0]
+    (0.0005, 'collector.total_frames=200000 (paper: 500000)')
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
+
+#: the row of each method in the paper's Table 2
+METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC"}
+
+PPO_DEFAULTS: dict[str, Any] = {
+    "method": "ppo",
+    "seed": 0,
+    "device": "cpu",
+    "resume": None,  # a run directory: continue it from its last checkpoint
+    "run_dir": None,  # default runs/<method>-<task>-s<seed>-<time>
+    "logger": "csv",
+    "progress": True,
+    "threads": 1,
+    "env": {"task": "pendulum", "num_envs": 10, "history_length": 10, "max_episode_steps": None},
+    "collector": {"frames_per_batch": 2000, "total_frames": 200_000},
+    "optim": {"lr": 5e-4, "epochs": 8, "minibatches": 4, "max_grad_norm": 0.5, "anneal": True, "eps": 1e-5},
+    "loss": {"gamma": 0.99, "lmbda": 0.95, "entropy_coeff": 0.01, "clip_epsilon": 0.2, "critic_coeff": 0.25,
+             "clip_value": True, "normalize_advantage": True},
+    "networks": {"hidden": [64, 64], "normalize_observations": True},
+    "context": {"cadm_run_dir": None, "pc_latent_dim": 10, "pc_hidden": [256, 128, 64], "pc_beta": 0.5},
+    "eval": {"every_frames": 10_000, "episodes_per_corner": 5, "regimes": ["train", "moderate", "extreme"],
+             "seed": 12345},
+}
+
+# the paper's protocol (supplementary "Training Details"), where it says something
+_PAPER = {
+    "env": {"num_envs": 10, "history_length": 10},
+    "collector": {"frames_per_batch": 2000},
+    "optim": {"lr": 5e-4, "epochs": 8, "minibatches": 4},
+    "loss": {"gamma": 0.99, "lmbda": 0.95, "entropy_coeff": 0.01},
+    "networks": {"hidden": [64, 64]},
+    "context": {"pc_latent_dim": 10, "pc_hidden": [256, 128, 64]},
+    "eval": {"every_frames": 10_000},
+}
+_LOGGERS = ("csv", "tensorboard", "wandb", "none")
+
+
+def paper_total_frames(task: str) -> int:
+    """The paper's training budget: 0.5M frames on CartPole, 5M elsewhere."""
+    return 500_000 if task == "cartpole" else 5_000_000
+
+
+def _merge(base: dict, update: Mapping) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
+    for key, value in cfg.items():
+        if key not in schema:
+            raise ValueError(f"unknown config key {where + str(key)!r}; valid keys: {', '.join(sorted(schema))}")
+        if isinstance(schema[key], dict):
+            if not isinstance(value, Mapping):
+                raise ValueError(f"config key {where + key!r} must be a group with keys {', '.join(schema[key])}")
+            _check_keys(value, schema[key], where + key + ".")
+
+
+def _require(cond: bool, message: str) -> None:
+    if not cond:
+        raise ValueError(message)
+
+
+def _int_at_least(value, name: str, minimum: int = 1) -> None:
+    _require(isinstance(value, int) and not isinstance(value, bool) and value >= minimum,
+             f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def resolve_ppo_config(cfg: Mapping | None = None) -> dict:
+    """Fill ``cfg`` from :data:`PPO_DEFAULTS` and validate it.
+
+    Raises:
+        ValueError: on an unknown key or method, or a bad value, naming the valid choices.
+    """
+    cfg = dict(cfg or {})
+    cfg.pop("hydra", None)
+    _check_keys(cfg, PPO_DEFAULTS)
+    out = _merge(PPO_DEFAULTS, cfg)
+    validate_ppo_config(out)
+    return out
+
+
+def validate_ppo_config(cfg: Mapping) -> None:
+    """Check a complete PPO config; raise :class:`ValueError` naming the bad value and the valid choices."""
+    import torchrl_cadm.envs  # noqa: F401  (registers the tasks)
+    from torchrl_cadm.envs import REGIMES
+    from torchrl_cadm.envs.base import get_task
+    from torchrl_cadm.training.config import _check_device
+
+    _require(cfg["method"] in CONDITIONINGS,
+             f"unknown method {cfg['method']!r}; valid methods: {', '.join(CONDITIONINGS)}")
+    task = get_task(cfg["env"]["task"])
+    _require(cfg["logger"] in _LOGGERS, f"unknown logger {cfg['logger']!r}; valid loggers: {', '.join(_LOGGERS)}")
+    _int_at_least(cfg["seed"], "seed", 0)
+    _check_device(cfg["device"])
+    _require(cfg["threads"] is None or (isinstance(cfg["threads"], int) and cfg["threads"] >= 1),
+             f"threads must be null or an integer >= 1, got {cfg['threads']!r}")
+    e, c, o, lo, ev, ctx = cfg["env"], cfg["collector"], cfg["optim"], cfg["loss"], cfg["eval"], cfg["context"]
+    _int_at_least(e["num_envs"], "env.num_envs")
+    _int_at_least(e["history_length"], "env.history_length", 0)
+    if cfg["method"] in ("stacked_ppo", "ppo_pc"):
+        _int_at_least(e["history_length"], f"env.history_length (needed by {cfg['method']})")
+    if e["max_episode_steps"] is not None:
+        _int_at_least(e["max_episode_steps"], "env.max_episode_steps")
+        _require(e["max_episode_steps"] <= task.episode_length, f"env.max_episode_steps ({e['max_episode_steps']}) "
+                 f"exceeds the episode length of {task.name} ({task.episode_length})")
+    _int_at_least(c["frames_per_batch"], "collector.frames_per_batch")
+    _int_at_least(c["total_frames"], "collector.total_frames")
+    _require(c["frames_per_batch"] % e["num_envs"] == 0, f"collector.frames_per_batch ({c['frames_per_batch']}) "
+             f"must be a multiple of env.num_envs ({e['num_envs']})")
+    _int_at_least(o["epochs"], "optim.epochs")
+    _int_at_least(o["minibatches"], "optim.minibatches")
+    _require(c["frames_per_batch"] % o["minibatches"] == 0, f"collector.frames_per_batch ({c['frames_per_batch']}) "
+             f"must be a multiple of optim.minibatches ({o['minibatches']})")
+    for name, value in (("optim.lr", o["lr"]), ("optim.eps", o["eps"]), ("loss.clip_epsilon", lo["clip_epsilon"])):
+        _require(float(value) > 0, f"{name} must be > 0, got {value!r}")
+    for name in ("gamma", "lmbda"):
+        _require(0.0 < float(lo[name]) <= 1.0, f"loss.{name} must be in (0, 1], got {lo[name]!r}")
+    _require(o["max_grad_norm"] is None or float(o["max_grad_norm"]) > 0,
+             f"optim.max_grad_norm must be null or > 0, got {o['max_grad_norm']!r}")
+    hidden = cfg["networks"]["hidden"]
+    _require(isinstance(hidden, (list, tuple)) and len(hidden) > 0 and all(isinstance(h, int) and h > 0 for h in
+             hidden), f"networks.hidden must be a non-empty list of positive integers, got {hidden!r}")
+    _int_at_least(ctx["pc_latent_dim"], "context.pc_latent_dim")
+    _require(float(ctx["pc_beta"]) >= 0, f"context.pc_beta must be >= 0, got {ctx['pc_beta']!r}")
+    if cfg["method"] == "ppo_cadm":
+        _require(ctx["cadm_run_dir"] is not None and os.path.isdir(str(ctx["cadm_run_dir"])),
+                 f"ppo_cadm needs context.cadm_run_dir=<a cadm_vanilla / cadm_pets run directory>, got "
+                 f"{ctx['cadm_run_dir']!r}")
+    _int_at_least(ev["every_frames"], "eval.every_frames")
+    _int_at_least(ev["episodes_per_corner"], "eval.episodes_per_corner", 0)
+    _int_at_least(ev["seed"], "eval.seed", 0)
+    regimes = ev["regimes"]
+    _require(isinstance(regimes, (list, tuple)) and len(regimes) > 0 and all(r in REGIMES for r in regimes)
+             and len(set(regimes)) == len(regimes),
+             f"eval.regimes must be distinct regimes among {', '.join(REGIMES)}; got {regimes!r}")
+    if cfg["resume"] is not None:
+        _require(os.path.isdir(str(cfg["resume"])), f"resume={cfg['resume']!r} is not a run directory")
+
+
+def ppo_departures(cfg: Mapping) -> list[str]:
+    """The ``group.key`` values of ``cfg`` that differ from the paper's protocol (the total frames included)."""
+    paper = _merge(_PAPER, {"collector": {"total_frames": paper_total_frames(cfg["env"]["task"])}})
+    out = []
+    for group, values in paper.items():
+        for key, ref in values.items():
+            value = cfg[group][key]
+            norm = list(value) if isinstance(value, tuple) else value
+            if norm != ref:
+                out.append(f"{group}.{key}={value} (paper: {ref})")
+    return out

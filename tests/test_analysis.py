@@ -297,3 +297,91 @@ def test_k_step_paths_agree_on_a_real_model(pendulum_data):
     torch.testing.assert_close(roll.error[0], one[ep1[4]])  # the two code paths give the same first step
     two, start = k_step_prediction_error(model, pendulum_data, enc, horizon=2)
     torch.testing.assert_close(roll.error[1], two[start == ep1[4]][0])
+
+
+# ---------------------------------------------------------------- figures and the CLI end to end
+from torchrl_cadm.analysis import plots  # noqa: E402
+from torchrl_cadm.analysis.__main__ import main as cli_main  # noqa: E402
+
+
+def test_plots_save_files(tmp_path):
+    g = torch.Generator().manual_seed(5)
+    fig = plots.plot_contexts({"PCA": torch.randn(30, 2, generator=g), "t-SNE": torch.randn(30, 2, generator=g)},
+                              torch.rand(30, generator=g), regime_index=torch.arange(30) % 3,
+                              regimes=("train", "moderate", "extreme"), color_label="mass",
+                              path=str(tmp_path / "c.png"))  # fmt: skip
+    assert len(fig.axes) == 4 and (tmp_path / "c.png").stat().st_size > 0
+    plots.close(fig)
+    b = {"center": [0.5, 1.0], "mean": [0.2, 0.1], "std": [0.0, 0.0], "count": [1, 1]}
+    fig = plots.plot_error_vs_parameter({"a": b, "empty": {"center": []}}, train_range=(0.8, 1.2),
+                                        path=str(tmp_path / "e.png"))  # fmt: skip
+    assert len(fig.axes[0].patches) == 1  # the shaded training range
+    plots.close(fig)
+    fig = plots.plot_rollout(torch.zeros(5, 4), torch.zeros(5, 4), path=str(tmp_path / "r.png"))
+    assert sum(ax.get_visible() for ax in fig.axes) == 4 and (tmp_path / "r.png").exists()
+    plots.close(fig)
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    from torchrl_cadm.training import train
+
+    root = tmp_path_factory.mktemp("runs")
+    for method in ("cadm_vanilla", "vanilla_dm"):
+        train({"task": "pendulum", "method": method, "preset": "tiny", "progress": False, "threads": 1,
+               "logger": "none", "run_dir": str(root / method),
+               "protocol": {"iterations": 1, "eval_episodes_per_corner": 0}}, verbose=False)  # fmt: skip
+    return root
+
+
+def _finite_numbers(obj):
+    if isinstance(obj, float):
+        yield obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _finite_numbers(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _finite_numbers(v)
+
+
+def test_cli_end_to_end_on_a_cadm_run(tiny_runs, tmp_path):
+    out = tmp_path / "an"
+    assert cli_main([str(tiny_runs / "cadm_vanilla"), "--episodes", "4", "--horizons", "1", "3", "--out", str(out),
+                     "--no-progress"]) == 0  # fmt: skip
+    for name in ("contexts_pca.png", "contexts_tsne.png", "prediction_error.png", "rollout.png", "analysis.json"):
+        assert (out / name).stat().st_size > 0, name
+    report = json.loads((out / "analysis.json").read_text())  # strict JSON: no NaN
+    for key in ("command", "commit", "date", "platform", "cpu_count", "torch_version", "wall_time_s"):
+        assert key in report["metadata"]
+    assert report["method"] == "cadm_vanilla" and report["regimes"] == ["train", "moderate", "extreme"]
+    assert all(math.isfinite(report["errors"][r][k]) for r in report["regimes"] for k in ("k1", "k3"))
+    assert set(report["contexts"]["probe_r2"]["all"]) == {"mass", "length"}
+    assert all(math.isfinite(v) for v in report["contexts"]["probe_r2"]["all"].values())
+    assert len(report["contexts"]["pca_explained_variance_ratio"]) == 2
+    assert len(report["per_episode"]) == 12 and all(math.isfinite(v) for v in _finite_numbers(report["errors"]))
+    assert len(report["rollouts"]["extreme"]["error_per_step"]) == report["rollouts"]["extreme"]["horizon"]
+
+
+def test_cli_vanilla_dm_skips_contexts_and_writes_to_run_dir(tiny_runs, capsys):
+    run = tiny_runs / "vanilla_dm"
+    assert cli_main([str(run), "--regimes", "extreme", "--episodes", "2", "--no-progress"]) == 0
+    assert "context panels skipped" in capsys.readouterr().out
+    report = json.loads((run / "analysis" / "analysis.json").read_text())
+    assert "skipped" in report["contexts"] and not (run / "analysis" / "contexts_pca.png").exists()
+    assert (run / "analysis" / "prediction_error.png").exists() and list(report["errors"]) == ["extreme"]
+
+
+def test_cli_clear_errors(tiny_runs, tmp_path, capsys):
+    assert cli_main([str(tmp_path)]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    assert cli_main([str(tiny_runs / "cadm_vanilla"), "--regimes", "hard"]) == 2
+    assert "valid regimes: train, moderate, extreme" in capsys.readouterr().err
+    no_ckpt = tmp_path / "copy"
+    no_ckpt.mkdir()
+    (no_ckpt / "config.yaml").write_text((tiny_runs / "cadm_vanilla" / "config.yaml").read_text())
+    assert cli_main([str(no_ckpt)]) == 2
+    assert "no checkpoint.pt" in capsys.readouterr().err
+    (no_ckpt / "config.yaml").write_text("method: grbal\ntask: pendulum\n")
+    assert cli_main([str(no_ckpt)]) == 2
+    assert "supported methods: vanilla_dm" in capsys.readouterr().err

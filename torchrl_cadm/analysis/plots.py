@@ -1,0 +1,172 @@
+"""Figures of the analysis (matplotlib, Agg backend, nothing displayed): each returns the figure and saves it
+when given a path.
+
+- :func:`plot_contexts`: context embeddings (one panel per embedding, e.g. PCA and t-SNE) coloured by a physics
+  parameter, one marker per regime (the paper's Figure 5).
+- :func:`plot_error_vs_parameter`: binned error against a parameter per method / regime, training range shaded
+  (Figure 4b).
+- :func:`plot_rollout`: true against imagined trajectory, one panel per state dimension (Figure 6).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+
+MARKERS = ("o", "^", "s", "D", "v", "P", "X")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _finish(fig, path: str | None, dpi: int = 110):
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
+    return fig
+
+
+def plot_contexts(panels: Mapping[str, torch.Tensor], color, *, regime_index: torch.Tensor | None = None,
+                  regimes: Sequence[str] = (), color_label="", title: str = "", path: str | None = None):
+    """Scatter each 2-d embedding of ``panels`` (``{title: [N, 2]}``) coloured by a physics parameter.
+
+    Args:
+        panels: panel title -> ``[N, 2]`` points (rows in the same order as the colours).
+        color: ``[N]`` the parameter that colours every panel, or ``{panel title: [N]}`` one per panel.
+        regime_index: ``[N]`` index into ``regimes`` (one marker per regime); ``None``: one marker.
+        regimes: regime names for the legend.
+        color_label: colour-bar label (e.g. ``"mass"``), or ``{panel title: label}``.
+        title: figure title.
+        path: save here (PNG) when given.
+
+    Example:
+        >>> fig = plot_contexts({"PCA": torch.randn(20, 2)}, torch.rand(20), color_label="mass")
+        >>> len(fig.axes)  # the panel and its colour bar
+        2
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.0), squeeze=False)
+    groups = [None] if regime_index is None else sorted(set(regime_index.tolist()))
+    for ax, (name, pts) in zip(axes[0], panels.items()):
+        pts = pts.detach().float().numpy()
+        c = (color[name] if isinstance(color, Mapping) else color).detach().reshape(-1).float().numpy()
+        lo, hi = float(c.min()), float(c.max())
+        sc = None
+        for gi, g in enumerate(groups):
+            rows = slice(None) if g is None else (regime_index == g).numpy()
+            label = regimes[g] if g is not None and g < len(regimes) else None
+            sc = ax.scatter(pts[rows, 0], pts[rows, 1], c=c[rows], cmap="viridis", vmin=lo, vmax=hi, s=9,
+                            alpha=0.75, marker=MARKERS[gi % len(MARKERS)], label=label, linewidths=0)  # fmt: skip
+        ax.set_title(name)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if regime_index is not None and regimes:
+            from matplotlib.lines import Line2D
+
+            handles = [Line2D([], [], ls="", marker=MARKERS[gi % len(MARKERS)], color="0.35", label=regimes[g])
+                       for gi, g in enumerate(groups) if g < len(regimes)]  # fmt: skip
+            ax.legend(handles=handles, fontsize=7, loc="best")
+        fig.colorbar(sc, ax=ax, label=color_label[name] if isinstance(color_label, Mapping) else color_label)
+    if title:
+        fig.suptitle(title)
+    return _finish(fig, path)
+
+
+def plot_error_vs_parameter(curves: Mapping[str, Mapping], *, parameter: str = "mass",
+                            train_range: tuple[float, float] | None = None, ylabel: str = "one-step MSE (raw units)",
+                            title: str = "", log_y: bool = True, path: str | None = None):
+    """Binned error against a parameter, one line per curve (e.g. method or regime), training range shaded.
+
+    Args:
+        curves: label -> the output of :func:`~torchrl_cadm.analysis.prediction.bin_errors`
+            (``center``, ``mean``, ``std``, ``count``).
+        parameter: x-axis label.
+        train_range: ``(low, high)`` of the training parameter set, shaded.
+        ylabel, title: labels.
+        log_y: logarithmic error axis.
+        path: save here when given.
+
+    Example:
+        >>> b = {"center": [0.5, 1.0, 1.5], "mean": [0.3, 0.1, 0.4], "std": [0.1, 0.0, 0.1], "count": [2, 2, 2]}
+        >>> fig = plot_error_vs_parameter({"CaDM": b}, train_range=(0.75, 1.25))
+        >>> fig.axes[0].get_xlabel()
+        'mass'
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.6, 3.9))
+    if train_range is not None:
+        ax.axvspan(*train_range, color="tab:pink", alpha=0.25, label="training range")
+    for i, (label, b) in enumerate(curves.items()):
+        if not b["center"]:
+            continue
+        ax.errorbar(b["center"], b["mean"], yerr=b["std"], marker=MARKERS[i % len(MARKERS)], capsize=2, ms=4,
+                    label=label)  # fmt: skip
+    if log_y:
+        ax.set_yscale("log")
+    ax.set_xlabel(parameter)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    return _finish(fig, path)
+
+
+def plot_rollout(true: torch.Tensor, predicted: torch.Tensor, *, dim_names: Sequence[str] | None = None,
+                 title: str = "", max_dims: int = 9, path: str | None = None):
+    """True against imagined states per state dimension.
+
+    Args:
+        true: ``[H + 1, D]`` real states.
+        predicted: ``[E, H + 1, D]`` per-member imagined states (``[H + 1, D]`` for one): thin lines per member,
+            a thick dashed line for the member mean.
+        dim_names: panel titles (default ``s[i]``).
+        title: figure title.
+        max_dims: plot at most the first ``max_dims`` dimensions.
+        path: save here when given.
+
+    Example:
+        >>> fig = plot_rollout(torch.zeros(6, 3), torch.zeros(2, 6, 3))
+        >>> len(fig.axes)
+        3
+    """
+    plt = _pyplot()
+    if predicted.dim() == 2:
+        predicted = predicted.unsqueeze(0)
+    dims = min(true.shape[-1], max_dims)
+    cols = min(dims, 3)
+    rows = -(-dims // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.5 * rows), squeeze=False)
+    steps = torch.arange(true.shape[0]).numpy()
+    for d in range(rows * cols):
+        ax = axes[d // cols][d % cols]
+        if d >= dims:
+            ax.set_visible(False)
+            continue
+        ax.plot(steps, true[:, d].numpy(), color="black", lw=1.6, label="true")
+        if predicted.shape[0] > 1:
+            for e in range(predicted.shape[0]):
+                ax.plot(steps, predicted[e, :, d].numpy(), color="tab:orange", lw=0.6, alpha=0.5)
+        ax.plot(steps, predicted.mean(0)[:, d].numpy(), color="tab:orange", lw=1.6, ls="--", label="model")
+        ax.set_title(dim_names[d] if dim_names is not None else f"s[{d}]", fontsize=9)
+        if d == 0:
+            ax.legend(fontsize=7)
+        if d // cols == rows - 1:
+            ax.set_xlabel("step")
+    if title:
+        fig.suptitle(title)
+    return _finish(fig, path)
+
+
+def close(fig) -> None:
+    """Release a figure returned by the functions above."""
+    _pyplot().close(fig)
+
+
+__all__ = ["close", "plot_contexts", "plot_error_vs_parameter", "plot_rollout"]

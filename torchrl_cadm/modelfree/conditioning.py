@@ -280,7 +280,10 @@ class ProbabilisticContextInput(PolicyInput):
 
     def posterior(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mu, sigma)`` of the product of the per-transition Gaussian factors, each ``[*B, latent_dim]``."""
-        x, mask = self.transitions(td)
+        return self.posterior_from(*self.transitions(td))
+
+    def posterior_from(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`posterior` of given transitions ``x [*B, K, 2 obs_dim + act_dim]`` and ``mask [*B, K]``."""
         out = self.encoder(self.transition_normalizer(x))
         mu_j, raw = out.chunk(2, dim=-1)
         var_j = nn.functional.softplus(raw) + self.min_std**2

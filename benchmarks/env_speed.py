@@ -1,6 +1,8 @@
 """Steps per second of each task: ``make_env`` (randomization, history, step counting) against the bare simulator.
 
-For every task these variants step the same precomputed random actions (resetting at the end of each episode),
+For every task these variants step precomputed random actions for ``--steps`` steps per env (the batched ones
+``--steps`` batch steps of ``--batch`` envs), each env reset at the end of its episode (termination, truncation or
+the task's episode length) and once at the start, so that every variant resets equally often per env step;
 interleaved over ``--repeats`` rounds so that machine noise hits them alike; times are medians over the rounds
 (``min_us_per_env_step``: the least disturbed round), and every ``*overhead`` is the median over the rounds of
 the per-round time ratio (variant / ``bare``, per env step) minus 1:
@@ -13,7 +15,11 @@ the per-round time ratio (variant / ``bare``, per env step) minus 1:
 * ``single``         -- ``make_single_env``: + ``RandomizePhysics`` + ``InstabilityGuard``;
 * ``serial`` / ``serial_batched`` -- ``make_env(backend="serial")`` with 1 / ``--batch`` envs (``SerialEnv`` +
   ``TransitionHistory(10)`` + ``StepCounter`` + ``InitTracker``);
-* ``fused`` / ``fused_batched`` -- the same with ``backend="fused"`` (:class:`~torchrl_cadm.envs.FusedTaskEnv`).
+* ``fused`` / ``fused_batched`` -- the same with ``backend="fused"`` (:class:`~torchrl_cadm.envs.FusedTaskEnv`);
+* ``torchrl_floor_batched`` -- a TorchRL env of ``--batch`` envs with no simulator at all (constant observation,
+  reward and done flags through ``EnvBase.step_and_maybe_reset``): the least any TorchRL env pays per batch step.
+  ``torchrl_floor_fraction`` is its time per env step over ``bare``'s: where it is above 0.1, no TorchRL env of
+  that many simulators meets a 10 % overhead target unless it steps the simulators faster than ``bare`` does.
 
 **The headline fields ``steps_per_s`` and ``overhead`` are those of ``make_env``'s default backend
 (``default_backend``, see :func:`~torchrl_cadm.envs.default_backend`) at ``--batch`` envs (``batch``, default 10:
@@ -44,6 +50,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _meta import run_metadata  # noqa: E402
@@ -68,47 +77,56 @@ def _bare_env(task, seed: int):
 
 
 def _bare_runner(task, actions: np.ndarray, episode: int):
-    """A closure stepping the bare simulator through ``actions``."""
-    env = _bare_env(task, 0)
-    if task.name.startswith("dmc_"):
-
-        def run():
-            env.reset()
-            for a in actions:
-                if env.step(a).last():
-                    env.reset()
-
-        return run
-
-    def run():
-        env.reset()
-        for i, a in enumerate(actions):
-            env.step(a)
-            if (i + 1) % episode == 0:
-                env.reset()
-
-    return run
-
-
-def _bare_batched_runner(task, actions: np.ndarray, episode: int):
-    """A closure stepping ``actions.shape[1]`` bare simulators in turn (``actions``: ``[T, num, ...]``): the least
-    any batched env does; many simulators step slower than one (cache), which the single ``bare`` loop hides."""
+    """A closure stepping ``actions.shape[1]`` bare simulators in turn through ``actions`` (``[T, num, ...]``), each
+    reset when its episode ends as users step them: gymnasium's ``terminated`` / ``truncated`` or ``episode`` steps
+    since its reset (the suite's ``LAST`` step for dm_control)."""
     envs = [_bare_env(task, seed) for seed in range(actions.shape[1])]
     dmc = task.name.startswith("dmc_")
 
     def run():
+        since = [0] * len(envs)
         for env in envs:
             env.reset()
-        for t, row in enumerate(actions):
-            for env, a in zip(envs, row):
-                out = env.step(a)
-                if dmc and out.last():
+        for row in actions:
+            for j, (env, a) in enumerate(zip(envs, row)):
+                if dmc:
+                    if env.step(a).last():
+                        env.reset()
+                    continue
+                _, _, terminated, truncated, _ = env.step(a)
+                since[j] += 1
+                if terminated or truncated or since[j] == episode:
                     env.reset()
-            if not dmc and (t + 1) % episode == 0:
-                for env in envs:
-                    env.reset()
+                    since[j] = 0
 
     return run
+
+
+class _NullEnv(EnvBase):
+    """The least a batched TorchRL env can do: no simulator, constant outputs (the task's observation and action
+    shapes, a reward and the three done flags), stepped through EnvBase's own ``step_and_maybe_reset``."""
+
+    def __init__(self, task, num_envs: int):
+        super().__init__(batch_size=torch.Size([num_envs]))
+        n = num_envs
+        self.observation_spec = Composite(observation=Unbounded((n, task.obs_dim)), shape=(n,))
+        self.action_spec = Bounded(-1.0, 1.0, (n, task.action_dim))
+        self.reward_spec = Unbounded((n, 1))
+        self._obs, self._reward = torch.zeros(n, task.obs_dim), torch.zeros(n, 1)
+        self._flag = torch.zeros(n, 1, dtype=torch.bool)
+
+    def _out(self, **extra) -> TensorDict:
+        flags = {key: self._flag for key in ("done", "terminated", "truncated")}
+        return TensorDict({"observation": self._obs, **flags, **extra}, batch_size=self.batch_size)
+
+    def _reset(self, tensordict=None, **kwargs):
+        return self._out()
+
+    def _step(self, tensordict):
+        return self._out(reward=self._reward)
+
+    def _set_seed(self, seed):
+        return seed
 
 
 def _torchrl_runner(env, actions: torch.Tensor):
@@ -140,15 +158,15 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
     if task.discrete:
         actions = actions.argmax(-1)
     episode = task.episode_length
-    batched_steps = steps // batch * batch
-    batched_actions = t_actions[:batched_steps].view(-1, batch, task.action_dim)
+    batched_actions = torch.as_tensor(rng.uniform(-1.0, 1.0, size=(steps, batch, task.action_dim)).astype(np.float32))
+    np_batched = batched_actions.argmax(-1).numpy() if task.discrete else batched_actions.numpy()
     runners = {
-        "bare": _bare_runner(task, actions, episode),
-        "bare_batched": _bare_batched_runner(task, actions[:batched_steps].reshape(-1, batch, *actions.shape[1:]),
-                                             episode),
+        "bare": _bare_runner(task, actions[:, None], episode),
+        "bare_batched": _bare_runner(task, np_batched, episode),
         "torchrl": _torchrl_runner(task.make_base_env(), t_actions),
         "single": _torchrl_runner(make_single_env(task, "train"), t_actions),
     }
+    runners["torchrl_floor_batched"] = _torchrl_runner(_NullEnv(task, batch), batched_actions)
     for backend in BACKENDS:
         runners[backend] = _torchrl_runner(make_env(task, "train", num_envs=1, seed=0, backend=backend),
                                            t_actions[:, None])
@@ -160,7 +178,7 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
     for _ in range(repeats):
         for key, run in runners.items():
             times[key].append(_time(run))
-    env_steps = {k: batched_steps if k.endswith("batched") else steps for k in runners}
+    env_steps = {k: steps * batch if k.endswith("batched") else steps for k in runners}
     per_step = {k: statistics.median(v) / env_steps[k] for k, v in times.items()}
 
     def ratio(key, base="bare"):  # median over the rounds of the paired per-env-step time ratio, minus 1
@@ -182,6 +200,7 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
         "n1_steps_per_s": rate(default),
         "n1_overhead": ratio(default),
         "bare_batched_steps_per_s": rate("bare_batched"),
+        "torchrl_floor_fraction": round(ratio("torchrl_floor_batched") + 1.0, 3),
         "torchrl_bare_steps_per_s": rate("torchrl"),
         "single_env_steps_per_s": rate("single"),
     }

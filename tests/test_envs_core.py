@@ -269,3 +269,24 @@ def test_planner_reward_equals_env_reward_through_make_env(name):
     reward = task.reward(td["observation"], td["action"], td["next", "observation"])
     torch.testing.assert_close(reward, td["next", "reward"].squeeze(-1), rtol=1e-4, atol=1e-4)
     assert torch.equal(task.done(td["next", "observation"]), td["next", "terminated"].squeeze(-1))
+
+
+def test_env_speed_benchmark_smoke(tmp_path):
+    """benchmarks/env_speed.py runs end to end on a tiny budget and writes every documented field."""
+    import json
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import env_speed
+
+    out = tmp_path / "env_speed.json"
+    results = env_speed.main(["--steps", "30", "--repeats", "1", "--batch", "3", "--tasks", "cartpole", "--out",
+                              str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["meta"]["command"].startswith("python ") and [r["task"] for r in results] == ["cartpole"]
+    row = saved["results"][0]
+    for key in ("steps_per_s", "bare_steps_per_s", "overhead", "torchrl_floor_fraction", "n1_overhead"):
+        assert isinstance(row[key], float), key
+    assert row["batch"] == 3 and row["torchrl_floor_fraction"] > 0
+    assert set(row["us_per_env_step"]) >= {"bare", "bare_batched", "torchrl_floor_batched", "fused_batched"}

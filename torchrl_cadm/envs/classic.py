@@ -16,7 +16,6 @@ env (``reset_mode="uniform"`` gives gymnasium's ``theta ~ U[-pi, pi]``, ``theta_
 from __future__ import annotations
 
 import math
-import operator
 from typing import Mapping
 
 import gymnasium
@@ -35,20 +34,10 @@ _THETA_LIMIT = 12 * 2 * math.pi / 360
 PENDULUM_RESET_MODES = ("down", "uniform")
 
 
-def _columns(envs, names: tuple[str, ...]) -> list[np.ndarray]:
-    """The attributes ``names`` of every env, one float64 array ``[n]`` per name."""
-    get = operator.attrgetter(*names)
-    return list(np.array([get(env) for env in envs], dtype=np.float64).reshape(len(envs), len(names)).T)
-
-
 def _sq(x: np.ndarray) -> np.ndarray:
     """``x ** 2`` as scalar Python / numpy computes it (C ``pow``), elementwise; numpy's array ``x ** 2`` is ``x * x``,
     which differs in the last bit now and then."""
     return np.float_power(x, 2)
-
-
-def _states(envs) -> np.ndarray:
-    return np.array([env.state for env in envs], dtype=np.float64).reshape(len(envs), -1)
 
 
 class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
@@ -74,10 +63,9 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
         return obs, 0.0 if failed else 1.0, failed, truncated, info
 
     @classmethod
-    def step_batch(cls, envs, action):
-        force_mag, polemass_length, total_mass, gravity, length, masspole, tau = _columns(
-            envs, cls._physics_attributes)
-        x, x_dot, theta, theta_dot = _states(envs).T
+    def step_batch(cls, envs, action, physics, state):
+        force_mag, polemass_length, total_mass, gravity, length, masspole, tau = physics
+        x, x_dot, theta, theta_dot = state.T
         force = np.where(np.asarray(action).reshape(-1) == 1, force_mag, -force_mag)
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
@@ -85,20 +73,22 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
         thetaacc = (gravity * sintheta - costheta * temp) / (
             length * (4.0 / 3.0 - masspole * np.square(costheta) / total_mass))
         xacc = temp - polemass_length * thetaacc * costheta / total_mass
+        new = np.empty_like(state)
         if envs[0].kinematics_integrator == "euler":
-            x, x_dot, theta, theta_dot = (x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot,
-                                          theta_dot + tau * thetaacc)
+            np.add(x, tau * x_dot, out=new[:, 0])
+            np.add(x_dot, tau * xacc, out=new[:, 1])
+            np.add(theta, tau * theta_dot, out=new[:, 2])
+            np.add(theta_dot, tau * thetaacc, out=new[:, 3])
         else:  # semi-implicit euler
-            x_dot = x_dot + tau * xacc
-            x = x + tau * x_dot
-            theta_dot = theta_dot + tau * thetaacc
-            theta = theta + tau * theta_dot
-        state = np.stack([x, x_dot, theta, theta_dot], axis=-1)
-        for env, row in zip(envs, state):
+            np.add(x_dot, tau * xacc, out=new[:, 1])
+            np.add(x, tau * new[:, 1], out=new[:, 0])
+            np.add(theta_dot, tau * thetaacc, out=new[:, 3])
+            np.add(theta, tau * new[:, 3], out=new[:, 2])
+        for env, row in zip(envs, new):
             env.state = row
-        obs = state.astype(np.float32)
+        obs = new.astype(np.float32)
         failed = (np.abs(obs[:, 0]) > _X_LIMIT) | (np.abs(obs[:, 2]) > _THETA_LIMIT)
-        return obs, np.where(failed, 0.0, 1.0), failed
+        return obs, np.where(failed, 0.0, 1.0), failed, new
 
 
 class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
@@ -151,21 +141,24 @@ class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
         return self._get_obs(), -float(cost), False, False, {}
 
     @classmethod
-    def step_batch(cls, envs, action):
-        m, length, g, dt, max_torque, max_speed = _columns(envs, cls._physics_attributes)
-        th, thdot = _states(envs).T
+    def step_batch(cls, envs, action, physics, state):
+        m, length, g, dt, max_torque, max_speed = physics
+        th, thdot = state.T
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(envs), -1)[:, 0], -1.0, 1.0)
         u = max_torque * a
         cost = _sq(angle_normalize(th)) + 0.1 * _sq(thdot) + 0.001 * _sq(a)
         newthdot = thdot + (3 * g / (2 * length) * np.sin(th) + 3.0 / (m * _sq(length)) * u) * dt
-        newthdot = np.clip(newthdot, -max_speed, max_speed)
-        state = np.stack([th + newthdot * dt, newthdot], axis=-1)
-        for env, row, torque in zip(envs, state, u.tolist()):
+        new = np.empty_like(state)
+        np.clip(newthdot, -max_speed, max_speed, out=new[:, 1])
+        np.add(th, new[:, 1] * dt, out=new[:, 0])
+        for env, row, torque in zip(envs, new, u.tolist()):
             env.state = row
             env.last_u = torque
-        theta = state[:, 0]
-        obs = np.stack([np.cos(theta), np.sin(theta), state[:, 1]], axis=-1).astype(np.float32)
-        return obs, -cost, np.zeros(len(envs), dtype=bool)
+        obs = np.empty((len(envs), 3), dtype=np.float32)
+        obs[:, 0] = np.cos(new[:, 0])
+        obs[:, 1] = np.sin(new[:, 0])
+        obs[:, 2] = new[:, 1]
+        return obs, -cost, np.zeros(len(envs), dtype=bool), new
 
 
 class _ClassicTask(Task):

@@ -118,6 +118,7 @@ class FusedTaskEnv(EnvBase):
         self._stepper = make_stepper(task, self._handles, self._sims)
         self._reset_sim = getattr(self._stepper, "reset_sim", None) or (lambda i: self._sims[i].reset()[0])
         self._last_obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)  # the guard's last finite obs
+        self._true_column = np.ones((num_envs, 1), dtype=bool)
         # emitted tensors and the step's arrays (a plain dict: Module attribute assignment is slow on the hot path)
         self._cache: dict = {}
         self._physics = {  # float32 numpy arrays [num_envs, *shape]: the true parameters of every simulator
@@ -333,15 +334,10 @@ class FusedTaskEnv(EnvBase):
         else:
             delta, hist_action, mask = (self._input_array(history, key, slot) for key, slot in _HISTORY_SLOTS)
         # fresh arrays (emitted tensors are never written again), the newest transition in the last slot
-        new_delta = np.empty(delta.shape, dtype=np.float32)
-        new_delta[:, :-1] = delta[:, 1:]
-        np.subtract(next_obs, obs, out=new_delta[:, -1])
-        new_action = np.empty(hist_action.shape, dtype=np.float32)
-        new_action[:, :-1] = hist_action[:, 1:]
-        new_action[:, -1] = _np(action).reshape(n, task.action_dim)
-        new_mask = np.empty(mask.shape, dtype=bool)
-        new_mask[:, :-1] = mask[:, 1:]
-        new_mask[:, -1] = True
+        new_delta = np.concatenate((delta[:, 1:], (next_obs - obs)[:, None]), axis=1)
+        new_action = np.concatenate((hist_action[:, 1:], _np(action).reshape(n, 1, task.action_dim)), axis=1,
+                                    dtype=np.float32)
+        new_mask = np.concatenate((mask[:, 1:], self._true_column), axis=1)
         return new_delta, new_action, new_mask
 
     # ------------------------------------------------------------------ fast paths
@@ -390,12 +386,10 @@ class FusedTaskEnv(EnvBase):
         obs[rows] = self._reset_rows(rows)
         step_count = arrays["step_count"].copy()
         step_count[rows] = 0
-        flags = {}
-        for key in ("terminated", "truncated", "done"):
-            flags[key] = arrays[key].copy()
-            flags[key][rows] = False
-        at_reset = np.array(0 >= self.max_steps)  # what _reset writes for truncated / done
-        flags["truncated"][rows] = flags["done"][rows] = at_reset
+        carry_on = ~done[:, None]
+        flags = {key: arrays[key] & carry_on for key in ("terminated", "truncated", "done")}
+        if self.max_steps <= 0:  # what _reset writes for truncated / done
+            flags["truncated"][rows] = flags["done"][rows] = True
         source = {
             "observation": self._emit("observation", obs),
             "physics": self._physics_td(),
@@ -404,18 +398,23 @@ class FusedTaskEnv(EnvBase):
             **{key: self._tensor(value) for key, value in flags.items()},
         }
         if history is not None:
-            history = tuple(array.copy() for array in history)
-            for array in history:
-                array[rows] = 0
-            source["history"] = self._history_td(*history)
+            delta, hist_action, mask = history
+            keep = carry_on[:, :, None]  # a select, not a product: +0.0 in the reset rows, as a fresh history
+            source["history"] = self._history_td(np.where(keep, delta, np.float32(0)),
+                                                 np.where(keep, hist_action, np.float32(0)), mask & carry_on)
         if extras and not done.all():  # TorchRL pads the entries the reset does not write with zeros
-            keep = self._tensor(~done)
+            keep = None
             for key, value in extras.items():
                 if isinstance(value, TensorDictBase):
+                    keep = self._tensor(~done) if keep is None else keep
                     extras[key] = value.where(keep, other=value.empty(), pad=0)
+                elif value.device.type == "cpu" and not value.requires_grad:
+                    array = value.numpy().copy()  # numpy: cheaper than torch.where on these small arrays
+                    array[rows] = 0
+                    extras[key] = torch.from_numpy(array)
                 else:
-                    extras[key] = torch.where(keep.reshape(-1, *[1] * (value.ndim - 1)), value,
-                                              torch.zeros((), dtype=value.dtype, device=value.device))
+                    mask = torch.as_tensor(~done, device=value.device).reshape(-1, *[1] * (value.ndim - 1))
+                    extras[key] = torch.where(mask, value, torch.zeros((), dtype=value.dtype, device=value.device))
         source.update(extras)
         return self._td(source)
 

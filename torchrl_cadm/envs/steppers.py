@@ -12,6 +12,8 @@ or :class:`BatchedSimStepper` for :class:`BatchSteppedEnv` classes such as the c
 
 from __future__ import annotations
 
+import operator
+
 import numpy as np
 
 from torchrl_cadm.envs.base import Task
@@ -37,18 +39,37 @@ class BatchSteppedEnv:
 
     ``step_batch`` must give exactly what the class's own ``step`` gives env by env (each family tests it);
     :class:`BatchedSimStepper` uses it for the fused backend unless a subclass overrides ``step`` (then its own
-    ``step`` is called per env).
+    ``step`` is called per env). The class names the env attributes its dynamics read
+    (``_physics_attributes``, read again after every reset) and keeps its state in ``env.state``.
     """
 
+    _physics_attributes: tuple[str, ...] = ()
+
     @classmethod
-    def step_batch(cls, envs, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step ``envs`` with ``action`` (``[n, ...]``), reading and writing their state; return
-        ``(obs [n, D] float32, reward [n] float64, terminated [n] bool)``."""
+    def batch_physics(cls, envs) -> np.ndarray:
+        """The ``_physics_attributes`` of ``envs`` as float64 ``[len(_physics_attributes), n]`` (one row each)."""
+        get = operator.attrgetter(*cls._physics_attributes)
+        return np.array([get(env) for env in envs], dtype=np.float64).reshape(len(envs), -1).T.copy()
+
+    @staticmethod
+    def batch_state(envs) -> np.ndarray:
+        """The envs' ``state`` as float64 ``[n, state_dim]``."""
+        return np.array([env.state for env in envs], dtype=np.float64).reshape(len(envs), -1)
+
+    @classmethod
+    def step_batch(cls, envs, action: np.ndarray, physics: np.ndarray,
+                   state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Step ``envs`` with ``action`` (``[n, ...]``) from ``state`` (:meth:`batch_state`) under ``physics``
+        (:meth:`batch_physics`); write each env's new state into it (``env.state``) and return
+        ``(obs [n, D] float32, reward [n] float64, terminated [n] bool, new state [n, state_dim])``."""
         raise NotImplementedError
 
 
 class BatchedSimStepper:
     """Step simulators of one :class:`BatchSteppedEnv` class with a single :meth:`~BatchSteppedEnv.step_batch`.
+
+    The physics attributes and the state of all simulators are kept as arrays between steps and re-read for the
+    simulators :meth:`after_reset` names (the fused env changes physics and state only at resets).
 
     Args:
         sims: the gymnasium envs (see :meth:`supports`).
@@ -67,6 +88,12 @@ class BatchedSimStepper:
             raise ValueError("BatchedSimStepper needs envs of one BatchSteppedEnv class that keep its step")
         self.sims = tuple(sims)
         self.env_class = type(sims[0])
+        self._physics = self.env_class.batch_physics(self.sims)
+        # None until every simulator has a state (a gymnasium env has none before its first reset)
+        self._state = None if any(getattr(sim, "state", None) is None for sim in self.sims) else self.env_class.batch_state(self.sims)
+        n = len(self.sims)
+        self._no_flags = np.zeros(n, dtype=bool)
+        self._no_flags.flags.writeable = False  # returned every step: nobody may write into it
 
     @staticmethod
     def supports(sims) -> bool:
@@ -78,12 +105,22 @@ class BatchedSimStepper:
         return step_matches_batch(cls, "step_batch") and all(type(sim) is cls for sim in sims)
 
     def step(self, commands: np.ndarray) -> tuple[np.ndarray, ...]:
-        obs, reward, terminated = self.env_class.step_batch(self.sims, commands)
-        n = len(self.sims)
-        return obs, reward, terminated, np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        if self._state is None:
+            self._state = self.env_class.batch_state(self.sims)
+        obs, reward, terminated, self._state = self.env_class.step_batch(self.sims, commands, self._physics,
+                                                                         self._state)
+        return obs, reward, terminated, self._no_flags.copy(), self._no_flags
 
     def after_reset(self, rows: list[int]) -> None:
-        """Nothing to do: :meth:`step` reads the simulators' state."""
+        """Re-read the physics and the state of the simulators ``rows`` (just reset, maybe with new physics)."""
+        reset = [self.sims[i] for i in rows]
+        self._physics[:, rows] = self.env_class.batch_physics(reset)
+        fresh = self.env_class.batch_state(reset)
+        if self._state is None:
+            self._state = np.full((len(self.sims), fresh.shape[1]), np.nan)
+        else:
+            self._state = self._state.copy()  # the other envs' state rows are views into the old array
+        self._state[rows] = fresh
 
 
 class LoopStepper:

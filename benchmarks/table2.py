@@ -1,0 +1,213 @@
+"""Table 2 of the paper (model-free rows) from our PPO runs: mean +- std over seeds per method, task and regime.
+
+Run the missing runs (one after the other, each a ``recipes/ppo.py`` process with one torch thread; a run whose
+results are already in ``--copy-to`` is skipped), then write ``benchmarks/results/table2.md`` / ``table2.json``::
+
+    python benchmarks/table2.py --tasks cartpole --methods ppo,stacked_ppo,ppo_cadm,ppo_pc --seeds 0 \\
+        --frames cartpole=500000,pendulum=1000000
+    python benchmarks/table2.py --collect-only                    # the table from the committed runs
+
+PPO + CaDM needs a trained CaDM encoder: by default the script first trains one per task and seed with the
+``cadm_vanilla`` recipe (its default config, same task and seed) under ``--runs-root``; ``--cadm-run-dir
+task=<run dir>`` uses a given run instead. Each cell is the return at the run's best evaluation (the highest
+train-regime return, the paper's "best during training"), averaged over seeds, beside the paper's value. Runs of
+different protocols (frames, overrides) never mix: one table per protocol.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+
+from _meta import run_metadata  # noqa: E402
+from table1 import find_results  # noqa: E402
+
+from torchrl_cadm.modelfree.config import METHOD_LABELS, paper_total_frames  # noqa: E402
+from torchrl_cadm.modelfree.conditioning import CONDITIONINGS  # noqa: E402
+from torchrl_cadm.training.published import TABLE2  # noqa: E402
+
+ROW_ORDER = ("Vanilla PPO", "Stacked PPO", "PPO + PC", "PPO + EP", "PPO + CaDM")
+REGIMES = ("train", "moderate", "extreme")
+DEFAULT_RUNS = os.path.join(HERE, "results", "table2_runs")
+
+
+def _pairs(text: str | None, cast=str) -> dict:
+    """``"a=1,b=2"`` -> ``{"a": 1, "b": 2}``."""
+    out = {}
+    for item in filter(None, (text or "").split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"expected task=value, got {item!r}")
+        out[key] = cast(value)
+    return out
+
+
+def run_name(method: str, task: str, frames: int, seed: int) -> str:
+    return f"{method}-{task}-f{frames}-s{seed}"
+
+
+def _run(cmd: list[str], log: str) -> None:
+    print("+", " ".join(cmd), f"> {log}", flush=True)
+    with open(log, "w") as f:
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def cadm_encoder_run(task: str, seed: int, root: str) -> str:
+    """A ``cadm_vanilla`` run (default config) on ``task`` with ``seed`` under ``root``; trained if missing."""
+    path = os.path.join(root, f"cadm_vanilla-{task}-s{seed}")
+    done = os.path.join(path, "results.json")
+    if os.path.isfile(done) and json.load(open(done)).get("status") == "complete":
+        return path
+    if os.path.isdir(path):
+        shutil.rmtree(path)
+    _run([sys.executable, os.path.join(ROOT, "recipes", "cadm_vanilla.py"), f"task={task}", f"seed={seed}",
+          "progress=false", "threads=1", f"run_dir={path}"], path + ".log")
+    return path
+
+
+def run_missing(methods, tasks, seeds, frames: dict, root: str, dest: str, overrides: list[str],
+                cadm_dirs: dict) -> None:
+    """Run every (method, task, seed) whose results are not in ``dest`` yet; copy each results.json to ``dest``."""
+    os.makedirs(root, exist_ok=True)
+    os.makedirs(dest, exist_ok=True)
+    for task in tasks:
+        budget = frames.get(task, paper_total_frames(task))
+        for seed in seeds:
+            for method in methods:
+                name = run_name(method, task, budget, seed)
+                target = os.path.join(dest, name + ".json")
+                if os.path.isfile(target):
+                    print(f"skip {name} (in {os.path.relpath(dest, ROOT)})", flush=True)
+                    continue
+                run_dir = os.path.join(root, name)
+                extra = []
+                if method == "ppo_cadm":
+                    extra.append(f"context.cadm_run_dir={cadm_dirs.get(task) or cadm_encoder_run(task, seed, root)}")
+                resume = os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
+                cmd = [sys.executable, os.path.join(ROOT, "recipes", "ppo.py")]
+                if resume:  # continue an interrupted run
+                    cmd += [f"resume={run_dir}", "progress=false"]
+                else:
+                    cmd += [f"method={method}", f"env.task={task}", f"seed={seed}",
+                            f"collector.total_frames={budget}", f"run_dir={run_dir}", "progress=false",
+                            "threads=1", *extra, *overrides]
+                _run(cmd, run_dir + ".log")
+                shutil.copyfile(os.path.join(run_dir, "results.json"), target)
+
+
+def _protocol(run: dict) -> str:
+    """The run's departures from the paper's protocol (the same string for runs that may be averaged)."""
+    deps = [d for d in run.get("protocol_departures", []) if not d.startswith("env.history_length=")
+            or run["method"] != "ppo_cadm"]
+    return "; ".join(deps) or "paper"
+
+
+def aggregate(files: list[str], select: str = "best") -> dict:
+    """``{protocol: {"runs", "cells": {task: {label: {regime: cell}}}}}`` over completed PPO runs."""
+    groups: dict = defaultdict(lambda: {"runs": [], "values": defaultdict(list)})
+    for path in files:
+        with open(path) as f:
+            run = json.load(f)
+        if run.get("preset") != "ppo" or run.get("status") != "complete" or not run.get("summary"):
+            continue
+        group = groups[_protocol(run)]
+        group["runs"].append({"file": os.path.relpath(path, ROOT), "method": run["method"], "task": run["task"],
+                              "seed": run["seed"], "frames": run["frames"],
+                              "wall_time_s": run["metadata"]["wall_time_s"],
+                              "frames_per_s": round(run["frames"] / run["metadata"]["wall_time_s"], 1),
+                              "best_at_frames": _frames_at(run, run["summary"]["best"]["iteration"])})
+        for regime, value in run["summary"][select]["returns"].items():
+            group["values"][(run["task"], run["method_label"], regime)].append(value["mean"])
+    out = {}
+    for protocol, group in groups.items():
+        cells: dict = defaultdict(lambda: defaultdict(dict))
+        for (task, label, regime), values in group["values"].items():
+            paper = TABLE2.get(task, {}).get(label, {}).get(regime)
+            cells[task][label][regime] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
+                                          "n": len(values), "values": values,
+                                          "paper": list(paper) if paper else None}
+        out[protocol] = {"runs": group["runs"], "cells": cells}
+    return out
+
+
+def _frames_at(run: dict, iteration: int) -> int:
+    return next(h["frames"] for h in run["iterations"] if h["iteration"] == iteration)
+
+
+def to_markdown(tables: dict) -> str:
+    lines = ["# Table 2 (model-free rows): our PPO runs beside the paper", "",
+             "Cells: mean +- std over seeds (n = seeds) of the average evaluation return at the selected evaluation; "
+             "in brackets the paper's mean +- std (5 runs, its best evaluation during training). Generated by "
+             "`benchmarks/table2.py`; PPO + EP is not implemented (paper value only).", ""]
+    for select, table in tables.items():
+        lines += [f"# {select} evaluation", ""]
+        for protocol, group in sorted(table.items()):
+            lines.append(f"## protocol: {'the paper' if protocol == 'paper' else 'departs in ' + protocol}")
+            for task, rows in sorted(group["cells"].items()):
+                lines += ["", f"### {task}", "", "| method | " + " | ".join(REGIMES) + " |",
+                          "|---|" + "---|" * len(REGIMES)]
+                for label in [*ROW_ORDER, *sorted(set(rows) - set(ROW_ORDER))]:
+                    cells = []
+                    for regime in REGIMES:
+                        c = rows.get(label, {}).get(regime)
+                        paper = TABLE2.get(task, {}).get(label, {}).get(regime)
+                        ref = f" [{paper[0]:.1f} +- {paper[1]:.1f}]" if paper else ""
+                        cells.append(f"{c['mean']:.1f} +- {c['std']:.1f} (n={c['n']}){ref}" if c else
+                                     f"not run{ref}")
+                    lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            lines += ["", "Runs: " + ", ".join(f"{r['method']}/{r['task']}/s{r['seed']} ({r['frames']} frames, "
+                                               f"{r['wall_time_s']:.0f} s, {r['frames_per_s']:.0f} frames/s)"
+                                               for r in sorted(group["runs"], key=lambda r: (r["task"], r["method"],
+                                                                                               r["seed"]))), ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    start = time.time()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--tasks", default="cartpole,pendulum")
+    parser.add_argument("--methods", default=",".join(CONDITIONINGS))
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--frames", default=None,
+                        help="per-task budgets, e.g. cartpole=500000,pendulum=1000000 (default: the paper's)")
+    parser.add_argument("--override", action="append", default=[], help="extra recipe override, e.g. eval.seed=1")
+    parser.add_argument("--cadm-run-dir", default=None, help="task=<cadm run dir>,... (default: train one)")
+    parser.add_argument("--runs-root", default=os.path.join(HERE, "results", "tmp", "table2"))
+    parser.add_argument("--copy-to", default=DEFAULT_RUNS, help="where each run's results.json is kept")
+    parser.add_argument("--collect-only", action="store_true", help="no runs: the table from --copy-to")
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "table2"), help="output path without suffix")
+    args = parser.parse_args(argv)
+    methods = args.methods.split(",")
+    bad = sorted(set(methods) - set(CONDITIONINGS))
+    if bad:
+        raise SystemExit(f"unknown methods {bad}; valid methods: {', '.join(CONDITIONINGS)}")
+    if not args.collect_only:
+        run_missing(methods, args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
+                    _pairs(args.frames, int), args.runs_root, args.copy_to, args.override, _pairs(args.cadm_run_dir))
+    files = find_results([args.copy_to])
+    tables = {select: aggregate(files, select) for select in ("best", "final")}
+    with open(args.out + ".md", "w") as f:
+        f.write(to_markdown(tables))
+    result = {"metadata": run_metadata(sys.argv if argv is None else ["benchmarks/table2.py", *argv], start),
+              "labels": METHOD_LABELS, "select": "best", "tables": tables["best"], "by_selection": tables}
+    with open(args.out + ".json", "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"{len(files)} runs -> {args.out}.md / .json", flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -376,3 +376,48 @@ def test_ppo_cadm_loads_the_run_encoder_and_takes_its_history_length(tmp_path):
     assert out["status"] == "complete" and out["config"]["env"]["history_length"] == encoder.history_length
     parts_ppo = build_ppo(out["config"], get_task("pendulum"))
     assert not any(p.requires_grad for p in parts_ppo["conditioning"].encoder.parameters())
+
+
+# ------------------------------------------------------------------ Table 2
+REFERENCE = os.path.join(os.path.dirname(ROOT), "shared", "reference", "cadm2020.json")
+
+
+@pytest.mark.skipif(not os.path.isfile(REFERENCE), reason="shared/reference is not beside the checkout")
+def test_published_table2_matches_reference():
+    from torchrl_cadm.training.published import TABLE2
+
+    with open(REFERENCE) as f:
+        ref = json.load(f)["published_results"]["table2_model_free"]
+    assert {t: {m: {r: list(v) for r, v in rows.items()} for m, rows in methods.items()}
+            for t, methods in TABLE2.items()} == ref
+
+
+def _load_table2():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("table2", os.path.join(ROOT, "benchmarks", "table2.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_table2_averages_each_runs_best_evaluation_over_seeds(tmp_path):
+    table2 = _load_table2()
+    for seed, train in ((0, [10.0, 30.0, 20.0]), (1, [5.0, 7.0, 50.0])):
+        iterations = [{"iteration": i, "frames": 100 * i,
+                       "eval": {"train": {"mean": t, "std": 0.0}, "extreme": {"mean": -t, "std": 0.0}}}
+                      for i, t in enumerate(train)]
+        from torchrl_cadm.training.report import summarize_run
+
+        run = {"method": "stacked_ppo", "method_label": "Stacked PPO", "task": "cartpole", "seed": seed,
+               "preset": "ppo", "status": "complete", "frames": 200, "protocol_departures": ["x=1 (paper: 2)"],
+               "metadata": {"wall_time_s": 2.0}, "iterations": iterations, "summary": summarize_run(iterations)}
+        with open(tmp_path / f"s{seed}.json", "w") as f:
+            json.dump(run, f)
+    files = table2.find_results([str(tmp_path)])
+    cells = table2.aggregate(files)["x=1 (paper: 2)"]["cells"]["cartpole"]["Stacked PPO"]
+    assert cells["train"]["values"] == [30.0, 50.0] and cells["train"]["mean"] == 40.0
+    assert cells["extreme"]["mean"] == -40.0
+    assert cells["train"]["paper"] == [198.6, 1.7]
+    md = table2.to_markdown({"best": table2.aggregate(files)})
+    assert "| Stacked PPO | 40.0 +- 10.0 (n=2) [198.6 +- 1.7]" in md and "| PPO + EP | not run" in md

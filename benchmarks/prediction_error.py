@@ -29,40 +29,19 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _meta import run_metadata  # noqa: E402
 
+from torchrl_cadm.analysis import bin_errors, collect_transitions, episode_errors  # noqa: E402
+from torchrl_cadm.analysis.plots import close, plot_error_vs_parameter  # noqa: E402
+from torchrl_cadm.analysis.run import train_range  # noqa: E402
 from torchrl_cadm.envs import get_task  # noqa: E402
-from torchrl_cadm.envs.factory import make_env  # noqa: E402
 from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder  # noqa: E402
 from torchrl_cadm.objectives import CaDMLoss  # noqa: E402
-from torchrl_cadm.training.fit import fit_model, one_step_prediction_error  # noqa: E402
+from torchrl_cadm.training.fit import fit_model  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 REGIMES = ("train", "moderate", "extreme")
 METHODS = ("vanilla_dm", "vanilla_cadm")
 #: (epochs, waves of train episodes) per task, sized for ~15 min on a shared 2-core CPU
 DEFAULTS = {"pendulum": (30, 3), "halfcheetah": (8, 1)}
-KEEP = ("observation", "action", ("next", "observation"), ("history", "observation_delta"), ("history", "action"),
-        ("history", "mask"))  # fmt: skip
-
-
-def collect(task_name: str, regime: str, num_envs: int, waves: int, steps: int, seed: int, history: int, first_id=0):
-    """``waves`` rollouts of ``steps`` random-action steps on ``num_envs`` envs, flat, one traj id per episode."""
-    env = make_env(task_name, regime, num_envs=num_envs, seed=seed, history_length=history)
-    task = get_task(task_name)
-    parts = []
-    for w in range(waves):
-        td = env.rollout(steps, break_when_any_done=False)  # a new rollout resets: new physics per env
-        if steps >= task.episode_length and not bool(td["next", "done"][:, steps - 1].all()):
-            raise RuntimeError("expected every episode to end at the last step of a wave")
-        out = td.select(*KEEP)
-        for name in task.parameter_names:
-            out.set(("physics", name), td["physics", name])
-        ids = first_id + w * num_envs + torch.arange(num_envs)
-        out.set(("collector", "traj_ids"), ids.unsqueeze(-1).expand(num_envs, steps).clone())
-        parts.append(out.reshape(-1))
-    env.close()
-    return torch.cat(parts)
-
-
 def build(method: str, task_name: str, history: int, hidden: tuple[int, ...]) -> CaDMLoss:
     task = get_task(task_name)
     if method == "vanilla_dm":
@@ -73,39 +52,26 @@ def build(method: str, task_name: str, history: int, hidden: tuple[int, ...]) ->
     return CaDMLoss(forward, encoder, BackwardModel.from_forward(forward), beta=0.5, mode="future_backward")
 
 
-def per_episode(errors: torch.Tensor, data, task_name: str) -> list[dict]:
-    rows = []
-    traj = data["collector", "traj_ids"]
-    for tid in torch.unique(traj).tolist():
-        sel = traj == tid
-        row = {"traj_id": tid, "error": errors[sel].mean().item()}
-        for name in get_task(task_name).parameter_names:
-            row[name] = data["physics", name][sel][0].tolist()
-        rows.append(row)
-    return rows
+def per_episode(data, model, encoder, regime: str) -> tuple[float, list[dict]]:
+    """Mean held-out one-step error of a regime and one row per episode (``traj_id``, ``error``, physics)."""
+    res = episode_errors(model, data, encoder, horizons=(1,), regime=regime)
+    rows = [{"traj_id": r.pop("episode"), "error": r.pop("error_k1"), **r} for r in res.rows()]
+    errors = res.error[1].double()
+    counts = res.count[1].double()
+    return float((errors * counts).sum() / counts.sum()), rows  # the mean over transitions, as before
 
 
-def plot(task_name: str, episodes: dict, train_range: tuple[float, float], path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    ax.axvspan(*train_range, color="pink", alpha=0.4, label="training range")
+def plot(task_name: str, episodes: dict, path: str) -> None:
+    """Error against mass per method (mean per mass value, training range shaded): the paper's Figure 4b."""
+    task = get_task(task_name)
+    curves = {}
     for method, rows in episodes.items():
-        masses = sorted({r["mass"] for r in rows})
-        means = [sum(r["error"] for r in rows if r["mass"] == m) / sum(r["mass"] == m for r in rows) for m in masses]
-        ax.plot(masses, means, marker="o", label=method.replace("_", " "))
-        ax.scatter([r["mass"] for r in rows], [r["error"] for r in rows], s=8, alpha=0.35)
-    ax.set_yscale("log")
-    ax.set_xlabel("mass (multiplier)" if task_name != "pendulum" else "mass")
-    ax.set_ylabel("one-step MSE (raw units)")
-    ax.set_title(f"{task_name}: held-out one-step prediction error")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        masses = torch.tensor([r["mass"] for r in rows]).reshape(len(rows), -1)[:, 0]
+        curves[method.replace("_", " ")] = bin_errors(masses, torch.tensor([r["error"] for r in rows]))
+    fig = plot_error_vs_parameter(curves, parameter="mass (multiplier)" if task_name != "pendulum" else "mass",
+                                  train_range=train_range(task, "mass"), title=f"{task_name}: held-out one-step "
+                                  "prediction error", path=path)  # fmt: skip
+    close(fig)
 
 
 def main(argv=None):
@@ -163,10 +129,11 @@ def run_task(task_name: str, args) -> dict:
     if args.quick:
         epochs, waves, train_steps, test_steps, hidden = 1, 1, min(100, train_steps), 50, (32, 32)
     t0 = time.time()
-    train = collect(task_name, "train", args.train_envs, waves, train_steps, args.seed, args.history)
+    train = collect_transitions(task_name, "train", args.train_envs * waves, steps=train_steps, num_envs=args.train_envs,
+                                seed=args.seed, history_length=args.history)  # fmt: skip
     tests = {
-        regime: collect(task_name, regime, args.test_envs, 1, test_steps, args.seed + 1000 + i, args.history,
-                        first_id=10**6)  # fmt: skip
+        regime: collect_transitions(task_name, regime, args.test_envs, steps=test_steps, seed=args.seed + 1000 + i,
+                                    history_length=args.history, first_episode=10**6)  # fmt: skip
         for i, regime in enumerate(REGIMES)
     }
     config = {"epochs": epochs, "train_transitions": len(train), "train_episodes": args.train_envs * waves,
@@ -183,16 +150,13 @@ def run_task(task_name: str, args) -> dict:
         fits[method] = {"train_loss": fit.train_loss, "valid_loss": fit.valid_loss, "fit_s": round(time.time() - t1, 1)}
         summary[method], rows = {}, []
         for regime, data in tests.items():
-            err = one_step_prediction_error(loss.forward_model, data, loss.context_encoder)
-            summary[method][regime] = err.mean().item()
-            rows += [dict(r, regime=regime) for r in per_episode(err, data, task_name)]
+            summary[method][regime], regime_rows = per_episode(data, loss.forward_model, loss.context_encoder, regime)
+            rows += regime_rows
         episodes[method] = rows
         print(task_name, method, {k: f"{v:.4g}" for k, v in summary[method].items()}, f"fit {fits[method]['fit_s']} s",
               flush=True)  # fmt: skip
-    masses = [v for corner in task.regime_corners("train") for v in corner["mass"]]
     if not args.quick:
-        plot(task_name, episodes, (min(masses), max(masses)),
-             os.path.join(os.path.dirname(args.out), f"prediction_error_{task_name}.png"))  # fmt: skip
+        plot(task_name, episodes, os.path.join(os.path.dirname(args.out), f"prediction_error_{task_name}.png"))
     return {"mean_error": summary, "config": config, "fit": fits, "per_episode": episodes}
 
 if __name__ == "__main__":

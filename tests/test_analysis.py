@@ -14,6 +14,7 @@ from torchrl_cadm.analysis import (
     collect_transitions,
     contexts_from_data,
     encode_contexts,
+    knn_probe_r2,
     linear_probe_r2,
     pca,
     physics_columns,
@@ -112,6 +113,19 @@ def test_probe_r2_known_answers():
     assert torch.isnan(linear_probe_r2(linear, torch.ones(n))).all()
 
 
+def test_knn_probe_sees_nonlinear_information():
+    g = torch.Generator().manual_seed(6)
+    n = 2000
+    phys = torch.rand(n, generator=g)
+    curve = torch.stack([torch.cos(6 * phys), torch.sin(6 * phys)], 1) + 0.01 * torch.randn(n, 2, generator=g)
+    assert knn_probe_r2(curve, phys) > 0.98 and linear_probe_r2(curve, phys) < 0.9
+    assert knn_probe_r2(torch.randn(n, 4, generator=g), phys) < 0.05  # about -1/k for unrelated features
+    s = ContextSamples(curve, {"mass": phys}, torch.arange(n), torch.zeros(n, dtype=torch.long), ("train",))
+    assert probe_physics(s, "knn")["mass"] > 0.98
+    with pytest.raises(ValueError, match="linear, knn"):
+        probe_physics(s, "mlp")
+
+
 def test_probe_split_by_groups_holds_whole_groups_out():
     # each group has its own random physics, contexts identify the group only through noise-free copies:
     # a row split would leak (R^2 ~ 1 via memorised group means); the group split does not
@@ -178,7 +192,11 @@ def test_tensordict_keys_configurable():
 
 
 # ---------------------------------------------------------------- prediction errors and rollouts
-from torchrl_cadm.analysis.prediction import bin_errors, episode_errors, k_step_prediction_error  # noqa: E402
+from torchrl_cadm.analysis.prediction import (  # noqa: E402
+    bin_errors,
+    episode_errors,
+    k_step_prediction_error,
+)
 from torchrl_cadm.analysis.rollouts import compare_rollout, open_loop  # noqa: E402
 from torchrl_cadm.training.fit import one_step_prediction_error  # noqa: E402
 
@@ -358,6 +376,7 @@ def test_cli_end_to_end_on_a_cadm_run(tiny_runs, tmp_path):
     assert all(math.isfinite(report["errors"][r][k]) for r in report["regimes"] for k in ("k1", "k3"))
     assert set(report["contexts"]["probe_r2"]["all"]) == {"mass", "length"}
     assert all(math.isfinite(v) for v in report["contexts"]["probe_r2"]["all"].values())
+    assert all(math.isfinite(v) for v in report["contexts"]["knn_probe_r2"]["all"].values())
     assert len(report["contexts"]["pca_explained_variance_ratio"]) == 2
     assert len(report["per_episode"]) == 12 and all(math.isfinite(v) for v in _finite_numbers(report["errors"]))
     assert len(report["rollouts"]["extreme"]["error_per_step"]) == report["rollouts"]["extreme"]["horizon"]

@@ -4,7 +4,11 @@ physics parameter, open-loop rollouts, their figures, and ``python -m torchrl_ca
 See ``docs/analysis.md``.
 """
 
-from torchrl_cadm.analysis.collect import TRANSITION_KEYS, collect_transitions, select_episodes
+from torchrl_cadm.analysis.collect import (
+    TRANSITION_KEYS,
+    collect_transitions,
+    select_episodes,
+)
 from torchrl_cadm.analysis.contexts import (
     ContextSamples,
     collect_contexts,
@@ -12,8 +16,20 @@ from torchrl_cadm.analysis.contexts import (
     encode_contexts,
     physics_columns,
 )
-from torchrl_cadm.analysis.prediction import EpisodeErrors, bin_errors, episode_errors, k_step_prediction_error
-from torchrl_cadm.analysis.projection import PCAResult, linear_probe_r2, pca, probe_physics, tsne
+from torchrl_cadm.analysis.prediction import (
+    EpisodeErrors,
+    bin_errors,
+    episode_errors,
+    k_step_prediction_error,
+)
+from torchrl_cadm.analysis.projection import (
+    PCAResult,
+    knn_probe_r2,
+    linear_probe_r2,
+    pca,
+    probe_physics,
+    tsne,
+)
 from torchrl_cadm.analysis.rollouts import RolloutComparison, compare_rollout, open_loop
 
 __all__ = [
@@ -30,6 +46,7 @@ __all__ = [
     "encode_contexts",
     "episode_errors",
     "k_step_prediction_error",
+    "knn_probe_r2",
     "linear_probe_r2",
     "open_loop",
     "pca",

@@ -47,19 +47,19 @@ class ContextSamples:
         """The regime name of every row."""
         return [self.regimes[i] for i in self.regime_index.tolist()]
 
-    def select(self, rows: torch.Tensor) -> "ContextSamples":
+    def select(self, rows: torch.Tensor) -> ContextSamples:
         """The rows ``rows`` (a bool mask or indices)."""
         return ContextSamples(self.context[rows], {k: v[rows] for k, v in self.physics.items()}, self.episode[rows],
                               self.regime_index[rows], self.regimes)  # fmt: skip
 
-    def of_regime(self, regime: str) -> "ContextSamples":
+    def of_regime(self, regime: str) -> ContextSamples:
         """The rows of one regime; a ``ValueError`` naming the held ones otherwise."""
         if regime not in self.regimes:
             raise ValueError(f"no samples of regime {regime!r}; these hold: {', '.join(self.regimes)}")
         return self.select(self.regime_index == self.regimes.index(regime))
 
     @classmethod
-    def cat(cls, parts: Sequence["ContextSamples"]) -> "ContextSamples":
+    def cat(cls, parts: Sequence[ContextSamples]) -> ContextSamples:
         """Join samples (regimes merged by name, episode ids offset so they stay distinct).
 
         Example:

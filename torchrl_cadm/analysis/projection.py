@@ -5,7 +5,8 @@
 - :func:`linear_probe_r2`: ridge regression ``target ~ features`` fitted on a train split (by group, e.g. by
   episode: rows of one episode share their physics), R^2 on the held-out split, per target column. About 1
   when the target is a linear function of the features, about 0 (or below) when they are unrelated.
-- :func:`probe_physics`: that probe for every physics parameter of a
+- :func:`knn_probe_r2`: the same with a k-nearest-neighbour regression (non-linear information).
+- :func:`probe_physics`: either probe for every physics parameter of a
   :class:`~torchrl_cadm.analysis.contexts.ContextSamples`.
 """
 
@@ -147,40 +148,81 @@ def linear_probe_r2(features: torch.Tensor, targets: torch.Tensor, *, groups: to
         >>> linear_probe_r2(z, p).item() > 0.99
         True
     """
+    xs, y, train, test = _standardized(features, targets, groups, train_fraction, seed)
+    y_mu = y[train].mean(0)
+    a = xs[train]
+    gram = a.T @ a + ridge * a.shape[0] * torch.eye(a.shape[1], dtype=a.dtype)
+    w = torch.linalg.solve(gram, a.T @ (y[train] - y_mu))
+    return _r2(y[test], xs[test] @ w + y_mu)
+
+
+def _r2(y: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+    """R^2 per column of held-out targets ``y`` ``[n, T]`` (``nan`` for a column constant there)."""
+    sse = (y - pred).pow(2).sum(0)
+    sst = (y - y.mean(0)).pow(2).sum(0)
+    tiny = 1e-12 * y.pow(2).sum(0).clamp_min(1e-300)
+    return torch.where(sst > tiny, 1 - sse / sst.clamp_min(1e-300), torch.full_like(sst, float("nan"))).float()
+
+
+def _standardized(features, targets, groups, train_fraction, seed):
     x = features.double().reshape(features.shape[0], -1)
     y = targets.double().reshape(targets.shape[0], -1)
     if x.shape[0] != y.shape[0]:
         raise ValueError(f"features and targets have {x.shape[0]} and {y.shape[0]} rows")
     train, test = _split(x.shape[0], groups, train_fraction, seed)
     mu, sd = x[train].mean(0), x[train].std(0, unbiased=False).clamp_min(1e-12)
-    xs = (x - mu) / sd
-    y_mu = y[train].mean(0)
-    a = xs[train]
-    gram = a.T @ a + ridge * a.shape[0] * torch.eye(a.shape[1], dtype=a.dtype)
-    w = torch.linalg.solve(gram, a.T @ (y[train] - y_mu))
-    pred = xs[test] @ w + y_mu
-    sse = (y[test] - pred).pow(2).sum(0)
-    sst = (y[test] - y[test].mean(0)).pow(2).sum(0)
-    tiny = 1e-12 * y[test].pow(2).sum(0).clamp_min(1e-300)
-    r2 = torch.where(sst > tiny, 1 - sse / sst.clamp_min(1e-300), torch.full_like(sst, float("nan")))
-    return r2.float()
+    return (x - mu) / sd, y, train, test
 
 
-def probe_physics(samples, **kwargs) -> dict[str, float]:
-    """:func:`linear_probe_r2` of every physics column of ``samples`` from its contexts, split by episode.
+def knn_probe_r2(features: torch.Tensor, targets: torch.Tensor, *, groups: torch.Tensor | None = None,
+                 train_fraction: float = 0.7, neighbours: int = 10, seed: int = 0,
+                 batch_size: int = 1024) -> torch.Tensor:
+    """Held-out R^2 of a k-nearest-neighbour regression ``targets ~ features`` (standardized features, mean of
+    the ``neighbours`` nearest train rows): a non-linear probe, next to :func:`linear_probe_r2`.
+
+    Args:
+        features, targets, groups, train_fraction, seed: as in :func:`linear_probe_r2`.
+        neighbours: k.
+        batch_size: held-out rows per distance computation.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> p = torch.rand(600, generator=g)
+        >>> z = torch.stack([torch.cos(6 * p), torch.sin(6 * p)], 1)  # a curve: not linear in p
+        >>> knn_probe_r2(z, p).item() > 0.95, linear_probe_r2(z, p).item() < 0.9
+        (True, True)
+    """
+    xs, y, train, test = _standardized(features, targets, groups, train_fraction, seed)
+    x_train, y_train = xs[train], y[train]
+    k = min(int(neighbours), x_train.shape[0])
+    preds = []
+    for chunk in xs[test].split(batch_size):
+        nearest = torch.cdist(chunk, x_train).topk(k, largest=False).indices  # [n, k]
+        preds.append(y_train[nearest].mean(1))
+    return _r2(y[test], torch.cat(preds))
+
+
+PROBES = {"linear": linear_probe_r2, "knn": knn_probe_r2}
+
+
+def probe_physics(samples, kind: str = "linear", **kwargs) -> dict[str, float]:
+    """A probe's held-out R^2 of every physics column of ``samples`` from its contexts, split by episode.
 
     Args:
         samples: a :class:`~torchrl_cadm.analysis.contexts.ContextSamples`.
-        **kwargs: ``train_fraction``, ``ridge``, ``seed`` of :func:`linear_probe_r2`.
+        kind: ``"linear"`` (:func:`linear_probe_r2`) or ``"knn"`` (:func:`knn_probe_r2`).
+        **kwargs: the probe's keyword arguments (``train_fraction``, ``seed``, ``ridge`` / ``neighbours``).
 
     Returns:
         ``{column name: R^2}`` (``nan`` for a parameter that does not vary in the held-out episodes).
     """
     from torchrl_cadm.analysis.contexts import physics_columns
 
+    if kind not in PROBES:
+        raise ValueError(f"unknown probe {kind!r}; valid probes: {', '.join(PROBES)}")
     names, y = physics_columns(samples.physics)
-    r2 = linear_probe_r2(samples.context, y, groups=samples.episode, **kwargs)
+    r2 = PROBES[kind](samples.context, y, groups=samples.episode, **kwargs)
     return dict(zip(names, r2.tolist()))
 
 
-__all__ = ["PCAResult", "linear_probe_r2", "pca", "probe_physics", "tsne"]
+__all__ = ["PROBES", "PCAResult", "knn_probe_r2", "linear_probe_r2", "pca", "probe_physics", "tsne"]

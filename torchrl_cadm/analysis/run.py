@@ -21,7 +21,10 @@ import torch
 
 from torchrl_cadm.analysis import plots
 from torchrl_cadm.analysis.collect import collect_transitions
-from torchrl_cadm.analysis.contexts import ContextSamples, contexts_from_data, physics_columns
+from torchrl_cadm.analysis.contexts import (
+    ContextSamples,
+    contexts_from_data,
+)
 from torchrl_cadm.analysis.prediction import bin_errors, episode_errors
 from torchrl_cadm.analysis.projection import pca, probe_physics, tsne
 from torchrl_cadm.analysis.rollouts import compare_rollout
@@ -117,15 +120,20 @@ def _has_contexts(encoder) -> bool:
 
 def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, use_tsne: bool = True,
                    tsne_points: int = 1500, seed: int = 0) -> dict:
-    """Probe R^2 (per regime and over all regimes), PCA variance and the PCA / t-SNE figures of ``samples``."""
-    probes = {"all": probe_physics(samples, seed=seed)}
+    """Linear and k-NN probe R^2 (per regime and over all regimes), PCA variance and the PCA / t-SNE figures of
+    ``samples``."""
+    probes = {"linear": {"all": probe_physics(samples, seed=seed)},
+              "knn": {"all": probe_physics(samples, "knn", seed=seed)}}  # fmt: skip
     for regime in samples.regimes:
         part = samples.of_regime(regime)
         if part.episode.unique().numel() >= 2:
-            probes[regime] = probe_physics(part, seed=seed)
+            for kind in probes:
+                probes[kind][regime] = probe_physics(part, kind, seed=seed)
     k = min(2, *samples.context.shape)
     proj = pca(samples.context, k=k)
-    report = {"num_samples": len(samples), "context_dim": int(samples.context.shape[1]), "probe_r2": probes,
+    report = {"num_samples": len(samples), "num_episodes": int(samples.episode.unique().numel()),
+              "context_dim": int(samples.context.shape[1]), "probe_r2": probes["linear"],
+              "knn_probe_r2": probes["knn"],
               "pca_explained_variance_ratio": proj.explained_variance_ratio.tolist(), "files": []}  # fmt: skip
     colours = colour_values(samples.physics)
     emb = proj.projection if k == 2 else torch.cat([proj.projection, torch.zeros_like(proj.projection)], 1)

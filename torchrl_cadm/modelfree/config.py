@@ -15,12 +15,12 @@ Example:
 
 from __future__ import annotations
 
-import copy
 import os
 from collections.abc import Mapping
 from typing import Any
 
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
+from torchrl_cadm.training.config import _merge as merge_config
 
 #: the row of each method in the paper's Table 2
 METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC"}
@@ -64,13 +64,7 @@ def paper_total_frames(task: str) -> int:
 
 
 def _merge(base: dict, update: Mapping) -> dict:
-    out = copy.deepcopy(base)
-    for key, value in update.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
+    return merge_config(base, update, skip_none=False)
 
 
 def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:

@@ -41,7 +41,7 @@ from torchrl_cadm.training import run_dir as rd
 from torchrl_cadm.training.report import format_table, summarize_run
 
 #: what a resumed run may change; everything else comes from the run directory's config
-_RESUMABLE = (("collector", "total_frames"), ("progress",), ("logger",))
+_RESUMABLE = ("collector.total_frames", "progress", "logger")
 
 
 def build_ppo(cfg: Mapping, task) -> dict:
@@ -94,19 +94,19 @@ def noise_reuse(conditioning):
 
 
 def _resume_config(cfg: Mapping) -> dict:
+    """The saved config of the run ``cfg["resume"]`` with the :data:`_RESUMABLE` values of ``cfg`` applied."""
+    from omegaconf import OmegaConf
+
     try:
-        saved = rd.load_config(str(cfg["resume"]))
+        saved = OmegaConf.create(rd.load_config(str(cfg["resume"])))
     except FileNotFoundError as err:
         raise ValueError(f"resume={cfg['resume']!r} is not a run directory ({err})") from None
+    given = OmegaConf.create({k: v for k, v in cfg.items() if k != "resume"})
     for path in _RESUMABLE:
-        value = cfg
-        for key in path:
-            value = value.get(key) if isinstance(value, Mapping) else None
+        value = OmegaConf.select(given, path)
         if value is not None:
-            target = saved
-            for key in path[:-1]:
-                target = target[key]
-            target[path[-1]] = value
+            OmegaConf.update(saved, path, value)
+    saved = OmegaConf.to_container(saved)
     saved.update(resume=None, run_dir=os.path.abspath(str(cfg["resume"])))
     return resolve_ppo_config(saved)
 

@@ -46,7 +46,7 @@ class HiddenGainEnv(EnvBase):
 
     def _reset(self, tensordict):
         mask = torch.ones(self.batch_size, dtype=torch.bool)
-        if tensordict is not None and "_reset" in tensordict.keys():
+        if tensordict is not None and "_reset" in tensordict:
             mask = tensordict.get("_reset").reshape(self.batch_size)
         n = int(mask.sum())
         self.x[mask] = torch.rand(n, 1, generator=self._gen) * 2 - 1
@@ -291,10 +291,10 @@ def test_pc_update_reuses_the_collection_noise_so_the_first_ratio_is_one():
 
 def test_discrete_task_gets_a_one_hot_categorical_actor():
     task = get_task("cartpole")
-    actor, critic = make_ppo_modules(task, make_conditioning("ppo", task), hidden=(8,))
+    actor, _ = make_ppo_modules(task, make_conditioning("ppo", task), hidden=(8,))
     td = actor(TensorDict({"observation": torch.randn(7, 4)}, [7]))
     assert td["action"].shape == (7, 2) and torch.equal(td["action"].sum(-1), torch.ones(7, dtype=td["action"].dtype))
-    assert "logits" in td.keys() and td["action_log_prob"].shape[0] == 7
+    assert "logits" in td and td["action_log_prob"].shape[0] == 7
 
 
 # ------------------------------------------------------------------ the recipe end to end

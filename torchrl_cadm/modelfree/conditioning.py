@@ -341,7 +341,7 @@ def make_conditioning(method: str, task, *, history_length: int = 10, encoder: n
     Raises:
         ValueError: for an unknown method (listing the valid ones) or ``ppo_cadm`` without an encoder.
     """
-    common = dict(normalize=normalize, out_key=out_key)
+    common = {"normalize": normalize, "out_key": out_key}
     if method == "ppo":
         return ObservationInput(task, **common)
     if method == "stacked_ppo":

@@ -159,7 +159,7 @@ def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequen
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
                 for k in ("entropy", "kl_approx", "clip_fraction", "explained_variance"):
-                    if k in out.keys():
+                    if k in out:
                         sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
                 steps += 1
     return {k: v / steps for k, v in sums.items()}

@@ -53,7 +53,9 @@ class FusedTaskEnv(EnvBase):
     The simulators are stepped by the batched stepper of their family (:mod:`torchrl_cadm.envs.steppers`:
     MuJoCo envs through their ``MjData`` with batched observations and rewards, classic-control envs with one
     numpy step for all, dm_control suite envs directly), or one by one through their gymnasium ``step`` for any
-    other env class.
+    other env class. The classic-control stepper keeps the simulators' physics attributes and state as arrays
+    between resets: physics changed on a handle (``task.set_physics``) between resets takes effect at the
+    simulator's next reset there (the MuJoCo and dm_control steppers read the model at every step).
 
     Args:
         task: a :class:`~torchrl_cadm.envs.Task` (built on a gymnasium env, or a dm_control task) or its name.

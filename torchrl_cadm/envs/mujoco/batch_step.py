@@ -58,6 +58,7 @@ class MujocoBatchStepper:
         self._qpos = np.empty((n, model.nq))
         self._qvel = np.empty((n, model.nv))
         self._warnings = np.empty((n, len(datas[0].warning.number)), dtype=datas[0].warning.number.dtype)
+        self.after_reset(list(range(n)))
 
     @staticmethod
     def supports(envs) -> bool:
@@ -104,7 +105,7 @@ class MujocoBatchStepper:
             if forward:
                 x_after[i] = x_view[0]
         warned = warnings.any(-1)
-        dt = np.array([opt.timestep for opt in self._opts]) * frame_skip
+        dt = self._dt
         velocity = (x_after - x_before) / dt
         obs, reward = self.env_class.batch_outputs(action, ctrl, velocity, qpos, qvel, dt)
         unstable = warned | ~(np.isfinite(qpos).all(-1) & np.isfinite(qvel).all(-1))
@@ -116,4 +117,5 @@ class MujocoBatchStepper:
         return obs, reward, never, never.copy(), unstable
 
     def after_reset(self, rows: list[int]) -> None:
-        """Nothing to do: every step reads the simulators' ``MjData``."""
+        """Re-read the simulators' step durations (everything else is read from ``MjData`` at every step)."""
+        self._dt = np.array([opt.timestep for opt in self._opts]) * self.frame_skip

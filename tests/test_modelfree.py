@@ -421,3 +421,66 @@ def test_table2_averages_each_runs_best_evaluation_over_seeds(tmp_path):
     assert cells["train"]["paper"] == [198.6, 1.7]
     md = table2.to_markdown({"best": table2.aggregate(files)})
     assert "| Stacked PPO | 40.0 +- 10.0 (n=2) [198.6 +- 1.7]" in md and "| PPO + EP | not run" in md
+
+
+# ------------------------------------------------------------------ PPO + EP
+def test_ep_probe_acts_first_then_the_actor_with_z_fixed_from_the_probe_steps():
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_cadm.envs import make_env
+    from torchrl_cadm.modelfree.probing import EnvironmentProbeInput, ProbingPolicy
+
+    task, k = get_task("pendulum"), 3
+    ep = EnvironmentProbeInput(task, history_length=k, latent_dim=2, hidden=(8,), probe_hidden=(8,))
+    actor, _ = make_ppo_modules(task, ep, hidden=(8,))
+    ep.probe = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), 0.777), in_keys=["observation"],
+                                out_keys=["action"])  # a probe whose actions are recognizable
+    env = make_env(task, num_envs=2, history_length=k).append_transform(ep.make_tensordict_primer())
+    td = env.rollout(8, ProbingPolicy(actor, ep))
+    actions, z = td["action"][..., 0], td["ep", "z"]
+    assert torch.all(actions[:, :k] == 0.777) and not torch.any(actions[:, k:] == 0.777)
+    assert torch.all(z[:, :k] == 0)
+    expected = ep.embedding.posterior(td[:, k])[0]
+    torch.testing.assert_close(z[:, k:], expected.unsqueeze(1).expand(-1, 8 - k, -1))
+    assert ep.acting_mask(td).tolist() == [[False] * k + [True] * (8 - k)] * 2
+
+
+def test_ep_probe_reward_is_the_error_reduction_of_its_episode_at_step_k_minus_1():
+    from torchrl_cadm.modelfree.probing import probe_rewards
+
+    k = 2
+    # two episodes of 2K steps: next_obs = obs + c_episode * action, c only visible through z
+    ids = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    step = torch.tensor([0, 1, 2, 3, 0, 1, 2, 3])
+    obs, act = torch.randn(8, 1), torch.randn(8, 1)
+    flat = TensorDict({"observation": obs, "action": act, ("next", "observation"): obs + act,
+                       ("collector", "traj_ids"): ids, "step_count": step.unsqueeze(-1)}, [8])
+
+    class Embedding:
+        extra_dim = 1
+
+        def posterior(self, td):
+            return td["collector", "traj_ids"].float().unsqueeze(-1), None
+
+    class Model(torch.nn.Module):  # error 1 without context, error (1 - z) with it: gains 0 and 1
+        def normalized_target(self, obs, nxt):
+            return torch.zeros_like(obs)
+
+        def normalized_output(self, obs, act, context=None):
+            return (torch.ones_like(obs) if context is None else 1 - context), None
+
+    reward, gain = probe_rewards(flat, Embedding(), (Model(), Model()), k)
+    assert reward.tolist() == [0, 0, 0, 0, 0, 1, 0, 0]
+    assert gain.tolist() == [0.0, 1.0]
+
+
+def test_ppo_ep_recipe_trains_the_probe_then_the_policy(tmp_path):
+    cfg = _tiny_cfg(tmp_path, method="ppo_ep", context={"ep_probe_frames": 200, "ep_model_hidden": [8],
+                                                        "pc_hidden": [8]})
+    cfg["collector"]["total_frames"] = 200
+    out = train_ppo(cfg, verbose=False)
+    assert out["status"] == "complete" and out["method_label"] == "PPO + EP"
+    from torchrl_cadm.training.checkpoint import load_checkpoint
+
+    state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")["models"]["actor"]
+    assert any("probe" in k for k in state) and any("embedding" in k for k in state)

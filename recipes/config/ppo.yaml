@@ -5,7 +5,7 @@ defaults:
   - override hydra/hydra_logging: disabled
   - _self_
 
-method: ppo             # ppo | stacked_ppo | ppo_cadm | ppo_pc
+method: ppo             # ppo | stacked_ppo | ppo_cadm | ppo_pc | ppo_ep
 seed: 0
 device: cpu
 resume: null            # a run directory: continue it from its last checkpoint
@@ -50,6 +50,8 @@ context:
   pc_latent_dim: 10     # ppo_pc latent (paper 10)
   pc_hidden: [256, 128, 64]  # ppo_pc encoder (paper)
   pc_beta: 0.5          # ppo_pc KL weight (paper: 0.5 or 1.0)
+  ep_probe_frames: 100000  # ppo_ep: probing-policy training steps before the task policy (paper: 100k or 125k)
+  ep_model_hidden: [200, 200, 200, 200]  # ppo_ep: the two dynamics models that reward the probe
 
 eval:
   every_frames: 10000   # paper: every 10k timesteps

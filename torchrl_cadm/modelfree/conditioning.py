@@ -48,7 +48,7 @@ from torchrl_cadm.modelfree.normalization import RunningNormalizer
 from torchrl_cadm.modules._keys import KeyedModule
 
 #: the model-free methods and the module that builds each one's policy input
-CONDITIONINGS = ("ppo", "stacked_ppo", "ppo_cadm", "ppo_pc")
+CONDITIONINGS = ("ppo", "stacked_ppo", "ppo_cadm", "ppo_pc", "ppo_ep")
 _DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
 
 
@@ -330,12 +330,13 @@ def make_conditioning(method: str, task, *, history_length: int = 10, encoder: n
     """The policy-input module of a model-free ``method`` (one of :data:`CONDITIONINGS`).
 
     Args:
-        method: ``"ppo"``, ``"stacked_ppo"``, ``"ppo_cadm"`` or ``"ppo_pc"``.
+        method: ``"ppo"``, ``"stacked_ppo"``, ``"ppo_cadm"``, ``"ppo_pc"`` or ``"ppo_ep"`` (an untrained probe: see
+            :mod:`torchrl_cadm.modelfree.probing`).
         task: the task.
         history_length: K of the env's history (stacked and PC).
         encoder: the pretrained CaDM encoder (``ppo_cadm`` only; see :func:`load_cadm_encoder`).
         normalize: running normalization of the raw features.
-        latent_dim, hidden: the PC encoder's latent width and hidden widths.
+        latent_dim, hidden: the PC / EP encoder's latent width and hidden widths.
         out_key: where the policy input is written.
 
     Raises:
@@ -352,6 +353,10 @@ def make_conditioning(method: str, task, *, history_length: int = 10, encoder: n
         return CaDMContextInput(task, encoder, **common)
     if method == "ppo_pc":
         return ProbabilisticContextInput(task, history_length, latent_dim=latent_dim, hidden=hidden, **common)
+    if method == "ppo_ep":
+        from torchrl_cadm.modelfree.probing import EnvironmentProbeInput
+
+        return EnvironmentProbeInput(task, history_length, latent_dim=latent_dim, hidden=hidden, **common)
     raise ValueError(f"unknown model-free method {method!r}; valid methods: {', '.join(CONDITIONINGS)}")
 
 

@@ -23,7 +23,8 @@ from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
 from torchrl_cadm.training.config import _merge as merge_config
 
 #: the row of each method in the paper's Table 2
-METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC"}
+METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC",
+                 "ppo_ep": "PPO + EP"}
 
 PPO_DEFAULTS: dict[str, Any] = {
     "method": "ppo",
@@ -40,7 +41,8 @@ PPO_DEFAULTS: dict[str, Any] = {
     "loss": {"gamma": 0.99, "lmbda": 0.95, "entropy_coeff": 0.01, "clip_epsilon": 0.2, "critic_coeff": 0.25,
              "clip_value": True, "normalize_advantage": True},
     "networks": {"hidden": [64, 64], "normalize_observations": True},
-    "context": {"cadm_run_dir": None, "pc_latent_dim": 10, "pc_hidden": [256, 128, 64], "pc_beta": 0.5},
+    "context": {"cadm_run_dir": None, "pc_latent_dim": 10, "pc_hidden": [256, 128, 64], "pc_beta": 0.5,
+                "ep_probe_frames": 100_000, "ep_model_hidden": [200, 200, 200, 200]},
     "eval": {"every_frames": 10_000, "episodes_per_corner": 5, "regimes": ["train", "moderate", "extreme"],
              "seed": 12345},
 }
@@ -119,7 +121,7 @@ def validate_ppo_config(cfg: Mapping) -> None:
     e, c, o, lo, ev, ctx = cfg["env"], cfg["collector"], cfg["optim"], cfg["loss"], cfg["eval"], cfg["context"]
     _int_at_least(e["num_envs"], "env.num_envs")
     _int_at_least(e["history_length"], "env.history_length", 0)
-    if cfg["method"] in ("stacked_ppo", "ppo_pc"):
+    if cfg["method"] in ("stacked_ppo", "ppo_pc", "ppo_ep"):
         _int_at_least(e["history_length"], f"env.history_length (needed by {cfg['method']})")
     if e["max_episode_steps"] is not None:
         _int_at_least(e["max_episode_steps"], "env.max_episode_steps")
@@ -144,6 +146,10 @@ def validate_ppo_config(cfg: Mapping) -> None:
              hidden), f"networks.hidden must be a non-empty list of positive integers, got {hidden!r}")
     _int_at_least(ctx["pc_latent_dim"], "context.pc_latent_dim")
     _require(float(ctx["pc_beta"]) >= 0, f"context.pc_beta must be >= 0, got {ctx['pc_beta']!r}")
+    _int_at_least(ctx["ep_probe_frames"], "context.ep_probe_frames")
+    _require(isinstance(ctx["ep_model_hidden"], (list, tuple)) and all(isinstance(h, int) and h > 0 for h in
+             ctx["ep_model_hidden"]), f"context.ep_model_hidden must be a list of positive integers, got "
+             f"{ctx['ep_model_hidden']!r}")
     if cfg["method"] == "ppo_cadm":
         _require(ctx["cadm_run_dir"] is not None and os.path.isdir(str(ctx["cadm_run_dir"])),
                  f"ppo_cadm needs context.cadm_run_dir=<a cadm_vanilla / cadm_pets run directory>, got "

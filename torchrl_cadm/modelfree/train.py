@@ -44,11 +44,19 @@ from torchrl_cadm.training.report import format_table, summarize_run
 _RESUMABLE = ("collector.total_frames", "progress", "logger")
 
 
-def build_ppo(cfg: Mapping, task) -> dict:
+def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = False) -> dict:
     """The conditioning module, actor, critic, GAE and ClipPPOLoss of a resolved PPO config.
 
+    Args:
+        cfg: a resolved PPO config.
+        task: the task.
+        train_probe: for ``ppo_ep``, run phase 1 (the probe and its encoder) now; ``False`` when the weights
+            come from a checkpoint.
+        verbose: print the probe's progress.
+
     Returns:
-        ``{"conditioning", "actor", "critic", "advantage", "loss"}``.
+        ``{"conditioning", "actor", "critic", "advantage", "loss", "policy"}``; ``policy`` is what collects and is
+        evaluated (the actor, or for ``ppo_ep`` the probe-then-actor :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`).
     """
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
@@ -66,12 +74,22 @@ def build_ppo(cfg: Mapping, task) -> dict:
     actor, critic = make_ppo_modules(task, conditioning, hidden=tuple(cfg["networks"]["hidden"]))
     actor.to(cfg["device"])
     critic.to(cfg["device"])
+    policy = actor
+    if cfg["method"] == "ppo_ep":
+        from torchrl_cadm.modelfree.probing import ProbingPolicy
+        from torchrl_cadm.modelfree.probing import train_probe as run_probe
+
+        if train_probe:
+            run_probe(task, cfg, conditioning, frames=ctx["ep_probe_frames"], verbose=verbose)
+        conditioning.freeze_probe()
+        policy = ProbingPolicy(actor, conditioning)
     advantage = GAE(gamma=lo["gamma"], lmbda=lo["lmbda"], value_network=critic, average_gae=False)
     loss = ClipPPOLoss(actor, critic, clip_epsilon=lo["clip_epsilon"], entropy_coeff=lo["entropy_coeff"],
                        critic_coeff=lo["critic_coeff"], loss_critic_type="l2",
                        normalize_advantage=bool(lo["normalize_advantage"]),
                        clip_value=bool(lo["clip_value"]))
-    return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss}
+    return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss,
+            "policy": policy}
 
 
 def trainable_parameters(*modules: torch.nn.Module) -> list[torch.nn.Parameter]:
@@ -129,22 +147,30 @@ class _EpisodeReturns:
 
 
 def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequence[torch.nn.Parameter]) -> dict:
-    """One PPO update on a collected ``[num_envs, T]`` batch; returns the mean of each logged loss term."""
+    """One PPO update on a collected ``[num_envs, T]`` batch; returns the mean of each logged loss term.
+
+    ``buffer`` is an empty-able replay buffer with a without-replacement sampler and no fixed batch size (each epoch
+    is ``minibatches`` draws of ``ceil(frames / minibatches)``)."""
     conditioning, loss_module = parts["conditioning"], parts["loss"]
     o = cfg["optim"]
     beta = float(cfg["context"]["pc_beta"])
     pop_kl = getattr(conditioning, "pop_kl", None)
     conditioning.update_normalizer(data)
+    acting = getattr(conditioning, "acting_mask", None)
     with noise_reuse(conditioning):
         with torch.no_grad():
             parts["advantage"](data)
+        flat = data.reshape(-1)
+        if acting is not None:  # PPO + EP: the probe's steps are not the actor's
+            flat = flat[acting(flat)]
         buffer.empty()
-        buffer.extend(data.reshape(-1))
+        buffer.extend(flat)
+        size = -(-len(flat) // o["minibatches"])
         sums: dict[str, float] = {}
         steps = 0
         for _ in range(o["epochs"]):
             for _ in range(o["minibatches"]):
-                batch = buffer.sample()
+                batch = buffer.sample(size)
                 out = loss_module(batch)
                 terms = {k: v for k, v in out.items() if k.startswith("loss_")}
                 kl = pop_kl() if pop_kl is not None else None
@@ -199,7 +225,8 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     if cfg["threads"]:
         torch.set_num_threads(cfg["threads"])
     seed_everything(cfg["seed"])
-    parts = build_ppo(cfg, task)
+    parts = build_ppo(cfg, task, train_probe=not os.path.isfile(os.path.join(run_dir, ckpt.CHECKPOINT_NAME)),
+                      verbose=verbose)
     if cfg["method"] == "ppo_cadm":  # the env's history must be what the pretrained encoder reads
         e["history_length"] = int(parts["conditioning"].history_length)
     rd.save_config(run_dir, cfg)
@@ -234,14 +261,19 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     env = make_env(task, "train", num_envs=e["num_envs"], seed=cfg["seed"], device=cfg["device"],
                    history_length=e["history_length"])
     set_episode_length(env, steps)
+    primer = getattr(parts["conditioning"], "make_tensordict_primer", None)  # PPO + EP carries z across steps
+    if primer is not None:
+        env = env.append_transform(primer())
     eval_env, layout = None, None
     if ev["episodes_per_corner"] > 0:
         eval_env, layout = make_eval_env(task, ev["regimes"], ev["episodes_per_corner"],
                                          history_length=e["history_length"], device=cfg["device"])
         set_episode_length(eval_env, steps)
+        if primer is not None:
+            eval_env = eval_env.append_transform(primer())
     fpb, total = c["frames_per_batch"], c["total_frames"]
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(fpb, device=cfg["device"]),
-                                    sampler=SamplerWithoutReplacement(), batch_size=fpb // cfg["optim"]["minibatches"])
+                                    sampler=SamplerWithoutReplacement())
     lr0, clip0 = float(cfg["optim"]["lr"]), float(cfg["loss"]["clip_epsilon"])
     total_updates = max(1, -(-total // fpb))
     episode_returns = _EpisodeReturns(e["num_envs"])
@@ -267,7 +299,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         if eval_env is None:
             return None
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            return evaluate(eval_env, layout, parts["actor"], seed=ev["seed"], max_steps=steps)
+            return evaluate(eval_env, layout, parts["policy"], seed=ev["seed"], max_steps=steps)
 
     def save() -> None:
         state = {"iteration": updates, "models": {k: m.state_dict() for k, m in models.items()},
@@ -287,7 +319,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             save()
         if frames < total:
             env.set_seed(cfg["seed"] * 100_003 + updates)
-            collector = Collector(env, parts["actor"], frames_per_batch=fpb, total_frames=total - frames,
+            collector = Collector(env, parts["policy"], frames_per_batch=fpb, total_frames=total - frames,
                                   device=cfg["device"])
         for data in collector or ():
             t0 = time.time()

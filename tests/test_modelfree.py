@@ -480,6 +480,7 @@ def test_ppo_ep_recipe_trains_the_probe_then_the_policy(tmp_path):
     cfg["collector"]["total_frames"] = 200
     out = train_ppo(cfg, verbose=False)
     assert out["status"] == "complete" and out["method_label"] == "PPO + EP"
+    assert [p["frames"] for p in out["probe_curve"]] == [100, 200]
     from torchrl_cadm.training.checkpoint import load_checkpoint
 
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")["models"]["actor"]

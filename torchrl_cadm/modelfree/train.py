@@ -55,8 +55,9 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
         verbose: print the probe's progress.
 
     Returns:
-        ``{"conditioning", "actor", "critic", "advantage", "loss", "policy"}``; ``policy`` is what collects and is
-        evaluated (the actor, or for ``ppo_ep`` the probe-then-actor :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`).
+        ``{"conditioning", "actor", "critic", "advantage", "loss", "policy", "probe_log"}``; ``policy`` is what
+        collects and is evaluated (the actor, or for ``ppo_ep`` the probe-then-actor
+        :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`); ``probe_log`` is phase 1's per-batch log (``ppo_ep``).
     """
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
@@ -74,13 +75,13 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
     actor, critic = make_ppo_modules(task, conditioning, hidden=tuple(cfg["networks"]["hidden"]))
     actor.to(cfg["device"])
     critic.to(cfg["device"])
-    policy = actor
+    policy, probe_log = actor, None
     if cfg["method"] == "ppo_ep":
         from torchrl_cadm.modelfree.probing import ProbingPolicy
         from torchrl_cadm.modelfree.probing import train_probe as run_probe
 
         if train_probe:
-            run_probe(task, cfg, conditioning, frames=ctx["ep_probe_frames"], verbose=verbose)
+            probe_log = run_probe(task, cfg, conditioning, frames=ctx["ep_probe_frames"], verbose=verbose)
         conditioning.freeze_probe()
         policy = ProbingPolicy(actor, conditioning)
     advantage = GAE(gamma=lo["gamma"], lmbda=lo["lmbda"], value_network=critic, average_gae=False)
@@ -89,7 +90,7 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
                        normalize_advantage=bool(lo["normalize_advantage"]),
                        clip_value=bool(lo["clip_value"]))
     return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss,
-            "policy": policy}
+            "policy": policy, "probe_log": probe_log}
 
 
 def trainable_parameters(*modules: torch.nn.Module) -> list[torch.nn.Parameter]:
@@ -240,6 +241,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     models = {"actor": parts["actor"], "critic": parts["critic"]}
     history: list[dict] = []
     train_curve: list[dict] = []
+    probe_curve = parts["probe_log"] or []
     frames, updates, elapsed = 0, 0, 0.0
     ckpt_path = os.path.join(run_dir, ckpt.CHECKPOINT_NAME)
     if os.path.isfile(ckpt_path):
@@ -251,6 +253,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         updates, extra = state["iteration"], state["extra"]
         frames, elapsed = extra["frames"], extra["elapsed_s"]
         history, train_curve = list(extra["history"]), list(extra["train_curve"])
+        probe_curve = list(extra.get("probe_curve", []))
         if verbose:
             print(f"[torchrl_cadm] resumed after {frames} frames ({updates} updates)", flush=True)
     logger = _make_logger(cfg, run_dir)
@@ -293,7 +296,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
                 "method_label": METHOD_LABELS[cfg["method"]], "task": task.name, "seed": cfg["seed"],
                 "preset": "ppo", "paper_protocol": not departures, "protocol_departures": departures,
                 "config": cfg, "frames": frames, "iterations": history, "train_curve": train_curve,
-                "summary": summarize_run(history)}
+                **({"probe_curve": probe_curve} if probe_curve else {}), "summary": summarize_run(history)}
 
     def evaluate_now() -> dict | None:
         if eval_env is None:
@@ -305,7 +308,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         state = {"iteration": updates, "models": {k: m.state_dict() for k, m in models.items()},
                  "optimizer": optimizer.state_dict(), "rng": ckpt.rng_state(),
                  "extra": {"frames": frames, "elapsed_s": elapsed + time.time() - start, "history": history,
-                           "train_curve": train_curve}}
+                           "train_curve": train_curve, "probe_curve": probe_curve}}
         ckpt.save_checkpoint(ckpt_path, state)
         rd.write_json(os.path.join(run_dir, rd.RESULTS_NAME), results())
         if history:

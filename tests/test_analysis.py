@@ -68,6 +68,18 @@ def test_collect_transitions_new_episode_after_early_end():
     assert (step[starts] == 0).all() and (step[~starts] > 0).all()
 
 
+def test_collect_transitions_with_a_policy():
+    from tensordict.nn import TensorDictModule
+
+    class Constant(torch.nn.Module):
+        def forward(self, obs):
+            return torch.full((*obs.shape[:-1], 1), 0.25)
+
+    policy = TensorDictModule(Constant(), in_keys=["observation"], out_keys=["action"])
+    data = collect_transitions("pendulum", "moderate", num_episodes=2, steps=4, policy=policy, history_length=2)
+    assert (data["action"] == 0.25).all() and (data["history", "action"][data["history", "mask"]] == 0.25).all()
+
+
 def test_contexts_from_data_routes_rows_members_and_skips_empty(pendulum_data):
     enc = NewestDeltaEncoder()
     s = contexts_from_data(enc, pendulum_data, "extreme", member=1, batch_size=10)

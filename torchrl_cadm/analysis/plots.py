@@ -82,7 +82,8 @@ def plot_contexts(panels: Mapping[str, torch.Tensor], color, *, regime_index: to
 def plot_error_vs_parameter(curves: Mapping[str, Mapping], *, parameter: str = "mass",
                             train_range: tuple[float, float] | None = None, ylabel: str = "one-step MSE (raw units)",
                             title: str = "", log_y: bool = True, path: str | None = None):
-    """Binned error against a parameter, one line per curve (e.g. method or regime), training range shaded.
+    """Binned error against a parameter, one line per curve (e.g. method or regime), training range shaded; error
+    bars one std (on a log axis the lower bar stops at a tenth of the mean).
 
     Args:
         curves: label -> the output of :func:`~torchrl_cadm.analysis.prediction.bin_errors`
@@ -106,7 +107,8 @@ def plot_error_vs_parameter(curves: Mapping[str, Mapping], *, parameter: str = "
     for i, (label, b) in enumerate(curves.items()):
         if not b["center"]:
             continue
-        ax.errorbar(b["center"], b["mean"], yerr=b["std"], marker=MARKERS[i % len(MARKERS)], capsize=2, ms=4,
+        low = [min(s, 0.9 * m) for s, m in zip(b["std"], b["mean"])] if log_y else b["std"]  # stays above 0
+        ax.errorbar(b["center"], b["mean"], yerr=[low, b["std"]], marker=MARKERS[i % len(MARKERS)], capsize=2, ms=4,
                     label=label)  # fmt: skip
     if log_y:
         ax.set_yscale("log")

@@ -118,6 +118,16 @@ def _has_contexts(encoder) -> bool:
     return encoder is not None and hasattr(encoder, "encode") and int(getattr(encoder, "context_dim", 0) or 0) > 0
 
 
+def _embedding_figure(method: str, points, colours, samples: ContextSamples, rows, title: str, path: str) -> str:
+    """One panel per parameter: ``points`` (rows ``rows`` of ``samples``) coloured by it; returns ``path``."""
+    panels = {f"{method}: {n}": points for n in colours}
+    fig = plots.plot_contexts(panels, {f"{method}: {n}": c[rows] for n, c in colours.items()},
+                              regime_index=samples.regime_index[rows], regimes=samples.regimes,
+                              color_label={f"{method}: {n}": n for n in colours}, title=title, path=path)  # fmt: skip
+    plots.close(fig)
+    return path
+
+
 def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, use_tsne: bool = True,
                    tsne_points: int = 1500, seed: int = 0) -> dict:
     """Linear and k-NN probe R^2 (per regime and over all regimes), PCA variance and the PCA / t-SNE figures of
@@ -138,14 +148,9 @@ def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, 
     colours = colour_values(samples.physics)
     emb = proj.projection if k == 2 else torch.cat([proj.projection, torch.zeros_like(proj.projection)], 1)
     if out_dir is not None:
-        path = os.path.join(out_dir, "contexts_pca.png")
         var = ", ".join(f"{v:.0%}" for v in report["pca_explained_variance_ratio"])
-        fig = plots.plot_contexts({f"PCA ({var}): {n}": emb for n in colours},
-                                  {f"PCA ({var}): {n}": c for n, c in colours.items()},
-                                  regime_index=samples.regime_index, regimes=samples.regimes,
-                                  color_label={f"PCA ({var}): {n}": n for n in colours}, title=title, path=path)
-        plots.close(fig)
-        report["files"].append(path)
+        report["files"].append(_embedding_figure(f"PCA ({var})", emb, colours, samples, torch.arange(len(samples)),
+                                                 title, os.path.join(out_dir, "contexts_pca.png")))  # fmt: skip
     if use_tsne:
         try:
             points, rows = tsne(samples.context, max_points=tsne_points, seed=seed)
@@ -154,13 +159,8 @@ def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, 
         else:
             report["tsne"] = {"points": int(rows.numel())}
             if out_dir is not None:
-                path = os.path.join(out_dir, "contexts_tsne.png")
-                fig = plots.plot_contexts({f"t-SNE: {n}": points for n in colours},
-                                          {f"t-SNE: {n}": c[rows] for n, c in colours.items()},
-                                          regime_index=samples.regime_index[rows], regimes=samples.regimes,
-                                          color_label={f"t-SNE: {n}": n for n in colours}, title=title, path=path)
-                plots.close(fig)
-                report["files"].append(path)
+                report["files"].append(_embedding_figure("t-SNE", points, colours, samples, rows, title,
+                                                         os.path.join(out_dir, "contexts_tsne.png")))  # fmt: skip
     return report
 
 

@@ -416,3 +416,16 @@ def test_cli_clear_errors(tiny_runs, tmp_path, capsys):
     (no_ckpt / "config.yaml").write_text("method: grbal\ntask: pendulum\n")
     assert cli_main([str(no_ckpt)]) == 2
     assert "supported methods: vanilla_dm" in capsys.readouterr().err
+
+
+def test_collect_transitions_same_seed_same_actions_and_rng_untouched():
+    torch.manual_seed(123)
+    a = collect_transitions("pendulum", "train", num_episodes=2, steps=5, history_length=2, seed=7)
+    after = torch.rand(1)
+    torch.rand(100)  # another global random state
+    b = collect_transitions("pendulum", "train", num_episodes=2, steps=5, history_length=2, seed=7)
+    torch.testing.assert_close(a["action"], b["action"])
+    torch.manual_seed(123)
+    torch.testing.assert_close(torch.rand(1), after)  # the caller's generator is left where it was
+    c = collect_transitions("pendulum", "train", num_episodes=2, steps=5, history_length=2, seed=8)
+    assert not torch.equal(a["action"], c["action"])

@@ -11,8 +11,6 @@ by the rollout and its next episode, with new physics, gets its own id.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDict, TensorDictBase  # noqa: F401  (TensorDict: the doctests)
 
@@ -56,7 +54,8 @@ def collect_transitions(
             method, if any, is called first.
         num_envs: envs stepped together (default ``min(num_episodes, 10)``); rows beyond ``num_episodes``
             of the last wave are dropped.
-        seed: env seed (the physics draws follow from it).
+        seed: env seed (the physics draws follow from it) and seed of the random actions (drawn from torch's
+            global generator inside a :func:`torch.random.fork_rng`, so the caller's random state is left as it was).
         history_length: K of the history the encoders read.
         first_episode: the first episode id.
         device: env device.
@@ -82,23 +81,32 @@ def collect_transitions(
     num_envs = min(num_episodes, 10) if num_envs is None else int(num_envs)
     env = make_env(task, regime, num_envs=num_envs, seed=seed, device=device, history_length=history_length)
     keys = [*TRANSITION_KEYS[:4], *(HISTORY_KEYS if history_length > 0 else ())]
-    parts, next_id, left = [], first_episode, num_episodes
-    try:
-        for _ in range(math.ceil(num_episodes / num_envs)):
-            if policy is not None and hasattr(policy, "reset"):
-                policy.reset()
-            with torch.no_grad():  # a new rollout resets every env: new physics draws
-                td = env.rollout(steps, policy, break_when_any_done=False)
-            td = td[:left]
-            out = td.select(*keys, "physics", "step_count", strict=False).cpu()
-            out.set("action", out.get("action").float())
-            ids, next_id = _episode_ids_per_row(td.get(("next", "done")).reshape(td.shape).cpu(), next_id)
-            out.set(TRAJ_KEY, ids)
-            parts.append(out.reshape(-1))
-            left -= td.shape[0]
-    finally:
-        env.close()
+    # random actions come from torch's global generator: seeded from ``seed`` here, restored afterwards
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        try:
+            parts = _rollouts(env, policy, steps, num_episodes, keys, first_episode)
+        finally:
+            env.close()
     return torch.cat(parts)
+
+
+def _rollouts(env, policy, steps: int, num_episodes: int, keys: list, first_episode: int) -> list:
+    """Successive ``env.rollout`` waves until ``num_episodes`` rows; each flat, with dense episode ids."""
+    parts, next_id, left = [], first_episode, num_episodes
+    while left > 0:
+        if policy is not None and hasattr(policy, "reset"):
+            policy.reset()
+        with torch.no_grad():  # a new rollout resets every env: new physics draws
+            td = env.rollout(steps, policy, break_when_any_done=False)
+        td = td[:left]
+        out = td.select(*keys, "physics", "step_count", strict=False).cpu()
+        out.set("action", out.get("action").float())
+        ids, next_id = _episode_ids_per_row(td.get(("next", "done")).reshape(td.shape).cpu(), next_id)
+        out.set(TRAJ_KEY, ids)
+        parts.append(out.reshape(-1))
+        left -= td.shape[0]
+    return parts
 
 
 def select_episodes(data: TensorDictBase, episodes, traj_key=TRAJ_KEY) -> TensorDictBase:

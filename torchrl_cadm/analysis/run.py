@@ -129,9 +129,9 @@ def _embedding_figure(method: str, points, colours, samples: ContextSamples, row
 
 
 def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, use_tsne: bool = True,
-                   tsne_points: int = 1500, seed: int = 0) -> dict:
+                   tsne_points: int = 1500, scatter_points: int = 4000, seed: int = 0) -> dict:
     """Linear and k-NN probe R^2 (per regime and over all regimes), PCA variance and the PCA / t-SNE figures of
-    ``samples``."""
+    ``samples`` (the figures show at most ``scatter_points`` / ``tsne_points`` seeded random rows)."""
     probes = {"linear": {"all": probe_physics(samples, seed=seed)},
               "knn": {"all": probe_physics(samples, "knn", seed=seed)}}  # fmt: skip
     for regime in samples.regimes:
@@ -149,8 +149,11 @@ def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, 
     emb = proj.projection if k == 2 else torch.cat([proj.projection, torch.zeros_like(proj.projection)], 1)
     if out_dir is not None:
         var = ", ".join(f"{v:.0%}" for v in report["pca_explained_variance_ratio"])
-        report["files"].append(_embedding_figure(f"PCA ({var})", emb, colours, samples, torch.arange(len(samples)),
-                                                 title, os.path.join(out_dir, "contexts_pca.png")))  # fmt: skip
+        rows = torch.arange(len(samples))
+        if len(samples) > scatter_points:  # a seeded subset keeps the figure small; the numbers use every row
+            rows = torch.randperm(len(samples), generator=torch.Generator().manual_seed(seed))[:scatter_points]
+        report["files"].append(_embedding_figure(f"PCA ({var})", emb[rows], colours, samples, rows, title,
+                                                 os.path.join(out_dir, "contexts_pca.png")))  # fmt: skip
     if use_tsne:
         try:
             points, rows = tsne(samples.context, max_points=tsne_points, seed=seed)

@@ -117,6 +117,7 @@ def main(argv=None):
     command = sys.argv if argv is None else ["benchmarks/context_analysis.py", *argv]
     fig_dir = tempfile.mkdtemp(prefix="context_analysis-")
     runs = [run_seed(args, seed, fig_dir if i == 0 else None) for i, seed in enumerate(args.seeds)]
+    meta = run_metadata(command, start)  # before the figures land in the tree (git_dirty describes the code)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     stem = os.path.splitext(os.path.abspath(args.out))[0]
     files = []
@@ -139,7 +140,7 @@ def main(argv=None):
         "task": args.task, "seeds": args.seeds, "probe_r2": probe, "knn_probe_r2": knn,
         "error": {r["seed"]: r["report"]["errors"] for r in runs},
         "figures": files, "runs": runs,
-        "meta": run_metadata(command, start),
+        "meta": meta,
     }  # fmt: skip
     write_json(args.out, finite_or_none(result))
     for kind, table in (("linear", probe), ("knn", knn)):

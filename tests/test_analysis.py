@@ -1,6 +1,7 @@
 """Analysis tools: known answers on synthetic data (probes, PCA), routing of contexts and errors, rollouts
 against a model whose predictions are exact, and the CLI end to end on a tiny recipe run."""
 
+import importlib.util
 import json
 import math
 
@@ -379,9 +380,13 @@ def test_cli_end_to_end_on_a_cadm_run(tiny_runs, tmp_path):
     out = tmp_path / "an"
     assert cli_main([str(tiny_runs / "cadm_vanilla"), "--episodes", "4", "--horizons", "1", "3", "--out", str(out),
                      "--no-progress"]) == 0  # fmt: skip
-    for name in ("contexts_pca.png", "contexts_tsne.png", "prediction_error.png", "rollout.png", "analysis.json"):
+    for name in ("contexts_pca.png", "prediction_error.png", "rollout.png", "analysis.json"):
         assert (out / name).stat().st_size > 0, name
     report = json.loads((out / "analysis.json").read_text())  # strict JSON: no NaN
+    if importlib.util.find_spec("sklearn") is not None:
+        assert (out / "contexts_tsne.png").stat().st_size > 0 and report["contexts"]["tsne"]["points"] > 0
+    else:  # without the analysis extra the t-SNE panel is skipped with the install hint
+        assert not (out / "contexts_tsne.png").exists() and "pip install" in report["contexts"]["tsne"]
     for key in ("command", "commit", "date", "platform", "cpu_count", "torch_version", "wall_time_s"):
         assert key in report["metadata"]
     assert report["method"] == "cadm_vanilla" and report["regimes"] == ["train", "moderate", "extreme"]

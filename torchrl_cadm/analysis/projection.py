@@ -86,9 +86,12 @@ def tsne(x: torch.Tensor, k: int = 2, *, perplexity: float = 30.0, seed: int = 0
     Raises:
         ImportError: without scikit-learn, naming ``pip install torchrl_cadm[analysis]``.
 
+    (The example is skipped by the doctests, which run without the ``analysis`` extra; ``tests/test_analysis.py``
+    runs it when scikit-learn is installed.)
+
     Example:
-        >>> emb, rows = tsne(torch.randn(40, 5), perplexity=5)
-        >>> tuple(emb.shape), rows.numel()
+        >>> emb, rows = tsne(torch.randn(40, 5), perplexity=5)  # doctest: +SKIP
+        >>> tuple(emb.shape), rows.numel()  # doctest: +SKIP
         ((40, 2), 40)
     """
     _require_sklearn()

@@ -485,3 +485,23 @@ def test_ppo_ep_recipe_trains_the_probe_then_the_policy(tmp_path):
 
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")["models"]["actor"]
     assert any("probe" in k for k in state) and any("embedding" in k for k in state)
+
+
+def test_pc_noise_is_drawn_once_per_episode():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_cadm.envs import make_env
+
+    task = get_task("pendulum")
+    pc = ProbabilisticContextInput(task, history_length=2, latent_dim=3, hidden=(8,))
+    actor, _ = make_ppo_modules(task, pc, hidden=(8,))
+    env = make_env(task, num_envs=2, history_length=2).append_transform(pc.make_tensordict_primer())
+    from torchrl_cadm.training.loop import set_episode_length
+
+    set_episode_length(env, 4)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        td = env.rollout(8, actor, break_when_any_done=False)
+    noise = td["pc", "noise"]
+    assert torch.equal(noise[:, 1:4], noise[:, :1].expand(-1, 3, -1))  # one draw per episode ...
+    assert torch.equal(noise[:, 5:8], noise[:, 4:5].expand(-1, 3, -1))
+    assert not torch.equal(noise[:, 0], noise[:, 4]) and not torch.equal(noise[0, 0], noise[1, 0])  # ... and env

@@ -209,11 +209,12 @@ class ProbabilisticContextInput(PolicyInput):
     action, its delta) is encoded independently by an MLP into a Gaussian factor ``N(mu_j, sigma_j^2)``; the
     posterior is their product over the real (masked-in) slots, ``sigma^2 = 1 / sum_j sigma_j^-2``,
     ``mu = sigma^2 sum_j mu_j sigma_j^-2`` (permutation invariant; the prior ``N(0, I)`` where no slot is real).
-    The policy sees ``z = mu + sigma * eps`` (reparameterized). Collection draws a fresh ``eps`` per step and writes
-    it under ``noise_key``; inside :meth:`reusing_noise` (the PPO update) the stored ``eps`` is reused, so the
-    log-probability ratio compares the same ``z`` function (a state without stored noise, e.g. GAE's next states,
-    gets ``z = mu``); under a deterministic interaction type (evaluation)
-    ``z = mu``. :meth:`kl` gives ``KL(q(z | history) || N(0, I))`` per sample (the recipe adds ``beta`` times its mean
+    The policy sees ``z = mu + sigma * eps`` (reparameterized). As PEARL holds one posterior sample per trajectory,
+    ``eps`` is drawn once per episode (at ``step_count == 0``, or at every call when the tensordict carries no stored
+    noise or no step count) and kept under ``noise_key``, which the env carries from step to step with
+    :meth:`make_tensordict_primer`. Inside :meth:`reusing_noise` (the PPO update) the stored ``eps`` is reused, so
+    the log-probability ratio compares the same ``z`` function (a state without stored noise gets ``z = mu``);
+    under a deterministic interaction type (evaluation) ``z = mu``. :meth:`kl` gives ``KL(q(z | history) || N(0, I))`` per sample (the recipe adds ``beta`` times its mean
     as ``loss_kl``).
 
     Args:
@@ -222,6 +223,7 @@ class ProbabilisticContextInput(PolicyInput):
         latent_dim: width of ``z`` (10 in the paper).
         hidden: encoder hidden widths ((256, 128, 64) in the paper).
         noise_key: where the sampling noise is stored.
+        step_count_key: the env's step counter (a new ``eps`` where it is 0).
         **kwargs: as :class:`PolicyInput`.
 
     Example:
@@ -234,13 +236,15 @@ class ProbabilisticContextInput(PolicyInput):
     uses_history = True
 
     def __init__(self, task, history_length: int, latent_dim: int = 10, hidden: Sequence[int] = (256, 128, 64),
-                 noise_key: NestedKey = ("pc", "noise"), min_std: float = 1e-3, **kwargs):
+                 noise_key: NestedKey = ("pc", "noise"), step_count_key: NestedKey = "step_count",
+                 min_std: float = 1e-3, **kwargs):
         if history_length < 1 or latent_dim < 1:
             raise ValueError(f"ppo_pc needs history_length >= 1 and latent_dim >= 1, got {history_length}, "
                              f"{latent_dim}")
         super().__init__(task, **kwargs)
         self.history_length, self.extra_dim, self.min_std = int(history_length), int(latent_dim), float(min_std)
         self._keys["noise"] = noise_key if isinstance(noise_key, (str, tuple)) else tuple(noise_key)
+        self._keys["step_count"] = step_count_key
         width = 2 * self.obs_dim + self.action_dim
         layers, last = [], width
         for h in hidden:
@@ -320,8 +324,19 @@ class ProbabilisticContextInput(PolicyInput):
             eps = td.get(self._keys["noise"], None)
             return mu if eps is None else mu + sigma * eps  # no stored noise (GAE's next states): the mean
         eps = torch.randn_like(mu)
+        stored, step = td.get(self._keys["noise"], None), td.get(self._keys["step_count"], None)
+        if stored is not None and step is not None:  # keep the episode's draw after its first step
+            eps = torch.where(step.reshape(*td.shape, 1) == 0, eps, stored)
         td.set(self._keys["noise"], eps)
         return mu + sigma * eps
+
+    def make_tensordict_primer(self):
+        """A :class:`~torchrl.envs.TensorDictPrimer` that carries ``noise_key`` from step to step (zeros at reset)."""
+        from torchrl.data import Composite, Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        return TensorDictPrimer(Composite({self._keys["noise"]: Unbounded(shape=(self.extra_dim,))}),
+                                default_value=0.0, expand_specs=True)
 
 
 def make_conditioning(method: str, task, *, history_length: int = 10, encoder: nn.Module | None = None,

@@ -242,14 +242,18 @@ def main(argv=None) -> list[dict]:
         get_task(name)  # unknown names fail before any timing
     start = time.time()
     torch.set_num_threads(1)
+    # taken now: the commit and thread count that ran, whatever lands or changes during the run
+    meta = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start)
     results = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name in args.tasks:
+            torch.set_num_threads(1)  # closing a TorchRL batched env raises the thread count by its workers
             row = bench_task(name, args.steps, args.repeats, args.profile, args.batch)
+            row["torch_threads_at_end"] = torch.get_num_threads()
             print(json.dumps({k: v for k, v in row.items() if not k.startswith("profile_")}), flush=True)
             results.append(row)
-    meta = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start)
+    meta["wall_time_s"] = round(time.time() - start, 3)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"meta": meta, "results": results}, indent=1) + "\n")
     return results

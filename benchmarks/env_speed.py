@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import io
 import json
 import os
@@ -174,10 +175,13 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
             make_env(task, "train", num_envs=batch, seed=0, backend=backend), batched_actions)
     for run in runners.values():  # warm-up
         _time(run)
+    gc.collect()
+    torch.set_num_threads(1)
     times = {k: [] for k in runners}
     for _ in range(repeats):
         for key, run in runners.items():
             times[key].append(_time(run))
+    threads = torch.get_num_threads()  # what the timed rounds ran with
     env_steps = {k: steps * batch if k.endswith("batched") else steps for k in runners}
     per_step = {k: statistics.median(v) / env_steps[k] for k, v in times.items()}
 
@@ -209,7 +213,7 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
         out[f"{key}_overhead"] = ratio(key)
     out["us_per_env_step"] = {k: round(1e6 * v, 1) for k, v in per_step.items()}
     out["min_us_per_env_step"] = {k: round(1e6 * min(v) / env_steps[k], 1) for k, v in times.items()}
-    out["steps"], out["repeats"] = steps, repeats
+    out["steps"], out["repeats"], out["torch_threads"] = steps, repeats, threads
     if profile:
         out["profile_default_batched"] = _profile(runners[f"{default}_batched"])
         out["profile_default_n1"] = _profile(runners[default])
@@ -248,9 +252,9 @@ def main(argv=None) -> list[dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name in args.tasks:
-            torch.set_num_threads(1)  # closing a TorchRL batched env raises the thread count by its workers
+            gc.collect()  # the last task's envs: a started TorchRL batched env raises the thread count when closed
+            torch.set_num_threads(1)
             row = bench_task(name, args.steps, args.repeats, args.profile, args.batch)
-            row["torch_threads_at_end"] = torch.get_num_threads()
             print(json.dumps({k: v for k, v in row.items() if not k.startswith("profile_")}), flush=True)
             results.append(row)
     meta["wall_time_s"] = round(time.time() - start, 3)

@@ -5,9 +5,10 @@ Run: ``python recipes/ppo.py method=ppo|stacked_ppo|ppo_cadm|ppo_pc env.task=car
 (config: recipes/config/ppo.yaml; the loop: torchrl_cadm.modelfree.train.train_ppo.)
 """
 
-from torchrl_cadm.modelfree.train import ppo_main
+from torchrl_cadm.modelfree.train import train_ppo
+from torchrl_cadm.training.cli import hydra_main
 
-main = ppo_main(__file__)
+main = hydra_main("ppo", __file__, train_fn=train_ppo)
 
 if __name__ == "__main__":
     main()

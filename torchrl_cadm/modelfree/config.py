@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
-from torchrl_cadm.training.config import _merge as merge_config
+from torchrl_cadm.training.config import merge_config
 
 #: the row of each method in the paper's Table 2
 METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC",
@@ -108,14 +108,14 @@ def validate_ppo_config(cfg: Mapping) -> None:
     import torchrl_cadm.envs  # noqa: F401  (registers the tasks)
     from torchrl_cadm.envs import REGIMES
     from torchrl_cadm.envs.base import get_task
-    from torchrl_cadm.training.config import _check_device
+    from torchrl_cadm.training.config import check_device
 
     _require(cfg["method"] in CONDITIONINGS,
              f"unknown method {cfg['method']!r}; valid methods: {', '.join(CONDITIONINGS)}")
     task = get_task(cfg["env"]["task"])
     _require(cfg["logger"] in _LOGGERS, f"unknown logger {cfg['logger']!r}; valid loggers: {', '.join(_LOGGERS)}")
     _int_at_least(cfg["seed"], "seed", 0)
-    _check_device(cfg["device"])
+    check_device(cfg["device"])
     _require(cfg["threads"] is None or (isinstance(cfg["threads"], int) and cfg["threads"] >= 1),
              f"threads must be null or an integer >= 1, got {cfg['threads']!r}")
     e, c, o, lo, ev, ctx = cfg["env"], cfg["collector"], cfg["optim"], cfg["loss"], cfg["eval"], cfg["context"]

@@ -212,7 +212,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
 
     from torchrl_cadm.envs import get_task, make_env
     from torchrl_cadm.training.evaluate import evaluate, make_eval_env
-    from torchrl_cadm.training.loop import _log, _make_logger, seed_everything, set_episode_length
+    from torchrl_cadm.training.loop import log_scalars, make_logger, seed_everything, set_episode_length
 
     start = time.time()
     cfg = dict(cfg or {})
@@ -256,7 +256,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         probe_curve = list(extra.get("probe_curve", []))
         if verbose:
             print(f"[torchrl_cadm] resumed after {frames} frames ({updates} updates)", flush=True)
-    logger = _make_logger(cfg, run_dir)
+    logger = make_logger(cfg, run_dir)
     if logger is not None and frames == 0:
         logger.log_hparams({k: str(v) for k, v in cfg.items()})
 
@@ -339,7 +339,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
                      "return": float(np.mean(finished)) if finished else None, "update_s": time.time() - t0,
                      **losses}
             train_curve.append(point)
-            _log(logger, {f"train/{k}": v for k, v in point.items() if k not in ("update",)}, frames)
+            log_scalars(logger, {f"train/{k}": v for k, v in point.items() if k not in ("update",)}, frames)
             if bar is not None:
                 bar.update(data.numel())
                 if finished:
@@ -351,7 +351,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
                 scalars = {}
                 for regime, result in (record["eval"] or {}).items():
                     scalars[f"eval/{regime}/return"] = result["mean"]
-                _log(logger, scalars, frames)
+                log_scalars(logger, scalars, frames)
                 save()
                 for hook in hooks:
                     hook(record)
@@ -374,34 +374,3 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         title = f"{METHOD_LABELS[cfg['method']]} on {task.name} ({frames} frames, {out['metadata']['wall_time_s']:.0f} s)"
         print(format_table(out["summary"], title), flush=True)
     return out
-
-
-def run_ppo_config(cfg) -> dict:
-    """:func:`train_ppo` on a hydra / OmegaConf / dict config; exit code 2 on a bad value, 130 after Ctrl-C."""
-    from omegaconf import DictConfig, OmegaConf
-
-    from torchrl_cadm.training.cli import EXIT_BAD_CONFIG, EXIT_INTERRUPTED
-
-    if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=True)
-    try:
-        out = train_ppo(cfg)
-    except ValueError as err:
-        print(f"[torchrl_cadm] config error: {err}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_BAD_CONFIG) from None
-    if out["status"] == "interrupted":
-        raise SystemExit(EXIT_INTERRUPTED)
-    return out
-
-
-def ppo_main(script_file: str) -> Callable[[], None]:
-    """A hydra ``main()`` for ``recipes/ppo.py`` reading ``<script dir>/config/ppo.yaml``."""
-    import hydra
-
-    config_path = os.path.join(os.path.dirname(os.path.abspath(script_file)), "config")
-
-    @hydra.main(config_path=config_path, config_name="ppo", version_base="1.3")
-    def main(cfg) -> None:
-        run_ppo_config(cfg)
-
-    return main

@@ -21,20 +21,26 @@ EXIT_BAD_CONFIG = 2
 EXIT_INTERRUPTED = 130
 
 
-def run_config(cfg) -> dict:
-    """Run :func:`~torchrl_cadm.training.loop.train` on a hydra / OmegaConf / dict config; exit cleanly on errors.
+def run_config(cfg, train_fn: Callable[[dict], dict] | None = None) -> dict:
+    """Run a training loop on a hydra / OmegaConf / dict config; exit cleanly on errors.
+
+    Args:
+        cfg: the config.
+        train_fn: the loop, taking the config as a plain dict and returning a summary with a ``"status"``
+            (default: the model-based :func:`~torchrl_cadm.training.loop.train`).
 
     Raises:
         SystemExit: code 2 on a bad config value (message on stderr), 130 after Ctrl-C.
     """
     from omegaconf import DictConfig, OmegaConf
 
-    from torchrl_cadm.training.loop import train
+    if train_fn is None:
+        from torchrl_cadm.training.loop import train as train_fn
 
     if isinstance(cfg, DictConfig):
         cfg = OmegaConf.to_container(cfg, resolve=True)
     try:
-        out = train(cfg)
+        out = train_fn(cfg)
     except ValueError as err:
         print(f"[torchrl_cadm] config error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_BAD_CONFIG) from None
@@ -43,12 +49,14 @@ def run_config(cfg) -> dict:
     return out
 
 
-def hydra_main(config_name: str, script_file: str) -> Callable[[], None]:
+def hydra_main(config_name: str, script_file: str,
+               train_fn: Callable[[dict], dict] | None = None) -> Callable[[], None]:
     """A ``main()`` for a recipe script reading ``<script dir>/config/<config_name>.yaml`` with hydra.
 
     Args:
         config_name: the config (the method's name).
         script_file: the recipe's ``__file__`` (locates ``config/``).
+        train_fn: the training loop (see :func:`run_config`; default: the model-based loop).
     """
     import hydra
 
@@ -56,6 +64,6 @@ def hydra_main(config_name: str, script_file: str) -> Callable[[], None]:
 
     @hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")
     def main(cfg) -> None:
-        run_config(cfg)
+        run_config(cfg, train_fn)
 
     return main

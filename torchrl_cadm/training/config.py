@@ -144,13 +144,13 @@ _SCALED = {
 }
 
 
-def _merge(base: dict, update: Mapping, *, skip_none: bool) -> dict:
+def merge_config(base: dict, update: Mapping, *, skip_none: bool) -> dict:
     out = copy.deepcopy(base)
     for key, value in update.items():
         if skip_none and value is None:
             continue
         if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value, skip_none=skip_none)
+            out[key] = merge_config(out[key], value, skip_none=skip_none)
         else:
             out[key] = copy.deepcopy(value)
     return out
@@ -185,7 +185,7 @@ def preset_values(preset: str, task: str, method: str) -> dict:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
     spec = get_method(method)
-    values = _merge(_PAPER, {"model": {"ensemble_size": spec.ensemble_size, "probabilistic": spec.probabilistic}},
+    values = merge_config(_PAPER, {"model": {"ensemble_size": spec.ensemble_size, "probabilistic": spec.probabilistic}},
                     skip_none=False)
     classic = task in CLASSIC_TASKS
     per_member = _paper_particles_per_member(spec)
@@ -193,9 +193,9 @@ def preset_values(preset: str, task: str, method: str) -> dict:
     if preset != "paper":
         scaled = copy.deepcopy(_SCALED[preset])
         per_member = scaled["planner"].pop("particles_per_member")
-        values = _merge(values, scaled, skip_none=False)
+        values = merge_config(values, scaled, skip_none=False)
     values["planner"]["particles"] = spec.ensemble_size * per_member if spec.probabilistic else 1
-    values = _merge(values, spec.config_defaults.get(preset, {}), skip_none=False)
+    values = merge_config(values, spec.config_defaults.get(preset, {}), skip_none=False)
     return values
 
 
@@ -218,13 +218,13 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
     cfg = dict(cfg or {})
     cfg.pop("hydra", None)
     _check_keys(cfg, DEFAULTS)
-    user = _merge(DEFAULTS, cfg, skip_none=False)
+    user = merge_config(DEFAULTS, cfg, skip_none=False)
     for key, choices in (("preset", PRESETS), ("logger", LOGGERS)):
         if user[key] not in choices:
             raise ValueError(f"unknown {key} {user[key]!r}; valid {key}s: {', '.join(choices)}")
     _check_task_and_method(user["task"], user["method"])
-    resolved = _merge(user, preset_values(user["preset"], user["task"], user["method"]), skip_none=False)
-    resolved = _merge(resolved, {g: user[g] for g in ("protocol", "model", "planner", "options")}, skip_none=True)
+    resolved = merge_config(user, preset_values(user["preset"], user["task"], user["method"]), skip_none=False)
+    resolved = merge_config(resolved, {g: user[g] for g in ("protocol", "model", "planner", "options")}, skip_none=True)
     if resolved["planner"]["type"] == "auto":
         resolved["planner"]["type"] = "rs" if user["task"] in CLASSIC_TASKS else "cem"
     validate_config(resolved)
@@ -261,7 +261,7 @@ def validate_config(cfg: Mapping) -> None:
 
     task = get_task(cfg["task"])
     _require(isinstance(cfg["seed"], int) and cfg["seed"] >= 0, f"seed must be an integer >= 0, got {cfg['seed']!r}")
-    _check_device(cfg["device"])
+    check_device(cfg["device"])
     p, m, pl = cfg["protocol"], cfg["model"], cfg["planner"]
     for key in ("iterations", "episodes_per_iteration", "num_envs", "epochs", "batch_size", "eval_every"):
         _positive_int(cfg, "protocol", key)
@@ -328,7 +328,7 @@ def episode_length(cfg: Mapping) -> int:
     return cfg["protocol"]["max_episode_steps"] or get_task(cfg["task"]).episode_length
 
 
-def _check_device(device: str) -> None:
+def check_device(device: str) -> None:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
@@ -344,7 +344,7 @@ def paper_departures(cfg: Mapping) -> list[str]:
         >>> paper_departures(resolve_config({"task": "pendulum", "method": "vanilla_dm", "preset": "paper"}))
         []
     """
-    paper = _merge(dict(cfg), preset_values("paper", cfg["task"], cfg["method"]), skip_none=False)
+    paper = merge_config(dict(cfg), preset_values("paper", cfg["task"], cfg["method"]), skip_none=False)
     if paper["planner"]["type"] == "auto":
         paper["planner"]["type"] = "rs" if cfg["task"] in CLASSIC_TASKS else "cem"
     out = []

@@ -70,7 +70,7 @@ def _resume_config(cfg: Mapping) -> dict:
     return resolve_config(saved)
 
 
-def _make_logger(cfg: Mapping, run_dir: str):
+def make_logger(cfg: Mapping, run_dir: str):
     if cfg["logger"] == "none":
         return None
     from torchrl.record.loggers import get_logger
@@ -79,7 +79,7 @@ def _make_logger(cfg: Mapping, run_dir: str):
     return get_logger(cfg["logger"], logger_name=run_dir, experiment_name="logs", **kwargs)
 
 
-def _log(logger, values: Mapping[str, float], step: int) -> None:
+def log_scalars(logger, values: Mapping[str, float], step: int) -> None:
     if logger is None:
         return
     for name, value in values.items():
@@ -250,7 +250,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         next_traj, elapsed = restored["extra"]["next_traj_id"], restored["extra"]["elapsed_s"]
         if verbose:
             print(f"[torchrl_cadm] resumed after iteration {restored['iteration']}", flush=True)
-    logger = _make_logger(cfg, run_dir)
+    logger = make_logger(cfg, run_dir)
     if logger is not None and first == 0:
         logger.log_hparams({k: str(v) for k, v in cfg.items()})
 
@@ -311,7 +311,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             for regime, ev in (evaluation or {}).items():
                 scalars[f"eval/{regime}/return"] = ev["mean"]
                 scalars.update({f"eval/{regime}/corner{c}": corner["mean"] for c, corner in enumerate(ev["corners"])})
-            _log(logger, scalars, it)
+            log_scalars(logger, scalars, it)
             ckpt.save_checkpoint(ckpt_path, ckpt.training_state(
                 iteration=it, modules=parts.modules, optimizer=optimizer, buffer=buffer,
                 extra={"history": history, "next_traj_id": next_traj, "elapsed_s": elapsed + time.time() - start}))

@@ -505,3 +505,67 @@ def test_pc_noise_is_drawn_once_per_episode():
     assert torch.equal(noise[:, 1:4], noise[:, :1].expand(-1, 3, -1))  # one draw per episode ...
     assert torch.equal(noise[:, 5:8], noise[:, 4:5].expand(-1, 3, -1))
     assert not torch.equal(noise[:, 0], noise[:, 4]) and not torch.equal(noise[0, 0], noise[1, 0])  # ... and env
+
+
+@pytest.mark.parametrize("method", ["stacked_ppo", "ppo_pc"])
+def test_update_starts_every_batch_at_ratio_one(method):
+    """The policy that collected a batch is the one its update starts from: with a zero learning rate every
+    minibatch's probability ratio is 1 (no clipping, zero KL), over consecutive batches (the running normalizer
+    and the reward scaler move between them)."""
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+
+    from torchrl_cadm.envs import make_env
+
+    torch.manual_seed(0)
+    cfg = resolve_ppo_config({"method": method, "env": {"task": "pendulum", "num_envs": 2, "history_length": 3},
+                              "collector": {"frames_per_batch": 60, "total_frames": 180},
+                              "optim": {"epochs": 2, "minibatches": 3}, "networks": {"hidden": [16]},
+                              "context": {"pc_hidden": [16], "pc_latent_dim": 3}})
+    task = get_task("pendulum")
+    parts = build_ppo(cfg, task)
+    with torch.no_grad():  # a head that reacts to its inputs (the 0.01 init hides a moved normalizer)
+        for p in parts["actor"].parameters():
+            p.mul_(30.0)
+    params = trainable_parameters(parts["actor"], parts["critic"])
+    optimizer = torch.optim.Adam(params, lr=0.0)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(60), sampler=SamplerWithoutReplacement())
+    env = make_env(task, "train", num_envs=2, seed=0, history_length=3)
+    primer = getattr(parts["conditioning"], "make_tensordict_primer", None)  # PPO + PC's per-episode noise
+    if primer is not None:
+        env = env.append_transform(primer())
+    collector = Collector(env, parts["policy"], frames_per_batch=60, total_frames=180)
+    scales = []
+    for data in collector:
+        raw = data["next", "reward"].clone()
+        out = update(parts, data, buffer, optimizer, cfg, params)
+        scales.append(float((raw / data["next", "reward"]).mean()))
+        assert out["clip_fraction"] == 0.0 and abs(out["kl_approx"]) < 1e-5, out
+        collector.update_policy_weights_()
+    collector.shutdown()
+    assert parts["conditioning"].normalizer.count == 180  # it did take in every batch
+    assert len(set(round(s, 4) for s in scales)) == 3  # the reward scale moved from batch to batch
+
+
+def test_reward_scaler_divides_by_the_running_return_std():
+    from torchrl_cadm.modelfree import RewardScaler
+
+    scaler = RewardScaler(num_envs=3, gamma=0.9)
+    torch.manual_seed(0)
+    reward = torch.randn(3, 50) * 100.0 - 300.0
+    done = torch.zeros(3, 50, dtype=torch.bool)
+    done[:, 24] = True
+    out = scaler(reward, done)
+    returns = torch.zeros(3, 50, dtype=torch.float64)
+    ret = torch.zeros(3, dtype=torch.float64)
+    for t in range(50):
+        ret = 0.9 * ret + reward[:, t].double()
+        returns[:, t] = ret
+        ret[done[:, t]] = 0.0
+    expected = (reward / returns.std(unbiased=False).float()).clamp(-10, 10)
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
+    assert torch.equal(scaler.running_return, ret)
+    assert RewardScaler(3, 0.9, enabled=False)(reward, done) is reward
+    with pytest.raises(ValueError, match=r"shape \[3, T\]"):
+        scaler(reward[:2], done[:2])

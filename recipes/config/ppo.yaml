@@ -38,8 +38,9 @@ loss:
   entropy_coeff: 0.01
   clip_epsilon: 0.2
   critic_coeff: 0.25    # TorchRL's l2 critic loss is (v - R)^2; the original's 0.5 * 0.5 (v - R)^2
-  clip_value: true      # value clipping with the clip range (the original's)
+  clip_value: true      # value clipping with the clip range, annealed with it (the original's)
   normalize_advantage: true  # per minibatch (the original's)
+  scale_rewards: true   # rewards / running std of the discounted return (VecNormalize's; see docs/modelfree.md)
 
 networks:
   hidden: [64, 64]      # tanh MLPs for policy and value (paper)

@@ -11,7 +11,7 @@ from torchrl_cadm.modelfree.conditioning import (
     load_cadm_encoder,
     make_conditioning,
 )
-from torchrl_cadm.modelfree.normalization import RunningNormalizer
+from torchrl_cadm.modelfree.normalization import RewardScaler, RunningNormalizer
 from torchrl_cadm.modelfree.policies import make_actor, make_critic, make_ppo_modules
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "ObservationInput",
     "PolicyInput",
     "ProbabilisticContextInput",
+    "RewardScaler",
     "RunningNormalizer",
     "StackedHistoryInput",
     "load_cadm_encoder",

@@ -39,7 +39,7 @@ PPO_DEFAULTS: dict[str, Any] = {
     "collector": {"frames_per_batch": 2000, "total_frames": 200_000},
     "optim": {"lr": 5e-4, "epochs": 8, "minibatches": 4, "max_grad_norm": 0.5, "anneal": True, "eps": 1e-5},
     "loss": {"gamma": 0.99, "lmbda": 0.95, "entropy_coeff": 0.01, "clip_epsilon": 0.2, "critic_coeff": 0.25,
-             "clip_value": True, "normalize_advantage": True},
+             "clip_value": True, "normalize_advantage": True, "scale_rewards": True},
     "networks": {"hidden": [64, 64], "normalize_observations": True},
     "context": {"cadm_run_dir": None, "pc_latent_dim": 10, "pc_hidden": [256, 128, 64], "pc_beta": 0.5,
                 "ep_probe_frames": 100_000, "ep_model_hidden": [200, 200, 200, 200]},

@@ -21,8 +21,9 @@ class RunningNormalizer(nn.Module):
 
     The statistics are exact (count, mean and sum of squared deviations merged batch by batch, Chan et al.), kept as
     buffers (checkpointed with the policy), and change only when :meth:`update` is called: the PPO loop calls it
-    once per collected batch, before the advantages are computed, so the policy is a fixed function during the
-    epochs over that batch. Before the first update it is the identity.
+    once per collected batch, after the epochs over that batch, so the policy that collected a batch is the one
+    whose log-probabilities its update starts from (the first probability ratio is 1) and the policy is a fixed
+    function of the raw inputs during the epochs. Before the first update it is the identity.
 
     Args:
         dim: number of features (the last dimension).
@@ -71,3 +72,59 @@ class RunningNormalizer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}, clip={self.clip}, enabled={self.enabled}"
+
+
+class RewardScaler(nn.Module):
+    """Rewards divided by the running std of the discounted return, as baselines' ``VecNormalize`` scales them.
+
+    Each env keeps its discounted return ``R <- gamma * R + r`` (reset to 0 when its episode ends); the std of every
+    ``R`` seen so far (exact running statistics) divides the rewards, clipped to ``[-clip, clip]``. The value function
+    then learns returns of order 1 whatever the task's reward scale, which keeps value clipping (in absolute units)
+    and one gradient-norm clip over actor and critic meaningful. Evaluation returns are the env's own.
+
+    Args:
+        num_envs: the collector's batch of envs (one running return each).
+        gamma: the discount.
+        clip: bound of the scaled rewards.
+        eps: added to the variance.
+        enabled: ``False``: rewards pass unchanged.
+
+    Example:
+        >>> scaler = RewardScaler(num_envs=2, gamma=0.5)
+        >>> r = torch.tensor([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
+        >>> done = torch.tensor([[False, True, False], [False, False, False]])
+        >>> out = scaler(r, done)
+        >>> scaler.running_return
+        tensor([1.0000, 3.5000], dtype=torch.float64)
+        >>> torch.allclose(out, r / scaler.stats.std.float())
+        True
+    """
+
+    def __init__(self, num_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True):
+        super().__init__()
+        self.gamma, self.clip, self.eps, self.enabled = float(gamma), float(clip), float(eps), bool(enabled)
+        self.stats = RunningNormalizer(1, enabled=enabled)
+        self.stats.to(torch.float64)
+        self.register_buffer("running_return", torch.zeros(int(num_envs), dtype=torch.float64))
+
+    @torch.no_grad()
+    def forward(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """Scale ``reward [num_envs, T]`` (``done [num_envs, T]``: the step ended its episode)."""
+        if not self.enabled:
+            return reward
+        if reward.shape[0] != self.running_return.shape[0] or done.shape != reward.shape:
+            raise ValueError(f"expected reward and done of shape [{self.running_return.shape[0]}, T], got "
+                             f"{tuple(reward.shape)} and {tuple(done.shape)}")
+        returns = torch.empty(reward.shape, dtype=torch.float64)
+        ret = self.running_return.clone()
+        for t in range(reward.shape[1]):
+            ret = ret * self.gamma + reward[:, t].double().cpu()
+            returns[:, t] = ret
+            ret = ret.masked_fill(done[:, t].cpu(), 0.0)
+        self.running_return.copy_(ret)
+        self.stats.update(returns.reshape(-1, 1))
+        scale = (self.stats.m2 / self.stats.count + self.eps).sqrt().to(reward.dtype).to(reward.device)
+        return (reward / scale).clamp(-self.clip, self.clip)
+
+    def extra_repr(self) -> str:
+        return f"gamma={self.gamma}, clip={self.clip}, enabled={self.enabled}"

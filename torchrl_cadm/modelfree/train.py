@@ -4,11 +4,14 @@ One update (sizes from the config, the paper's by default):
 
 1. a TorchRL :class:`~torchrl.collectors.Collector` over ``make_env(task, "train", num_envs)`` gives
    ``frames_per_batch`` frames (10 envs x 200 steps) with the current actor;
-2. the policy input's running normalizer takes in the batch, then :class:`~torchrl.objectives.value.GAE`
-   writes advantages and value targets (once per batch, as the original);
+2. the rewards are divided by the running std of the discounted return (:class:`~torchrl_cadm.modelfree.normalization.RewardScaler`,
+   ``loss.scale_rewards``), then :class:`~torchrl.objectives.value.GAE` writes advantages and value targets (once
+   per batch, as the original);
 3. ``epochs`` passes over the batch in ``minibatches`` minibatches drawn without replacement from a replay
    buffer, each minimizing :class:`~torchrl.objectives.ClipPPOLoss` (plus ``beta * KL`` for PPO + PC), gradient
-   norm clipped; the learning rate and the clip range decay linearly to 0 over the run (the original's schedule);
+   norm clipped; the learning rate, the clip range and the value clip decay linearly to 0 over the run (the
+   original's schedule); then the policy input's running normalizer takes in the batch, so that the next batch is
+   collected and updated under the same statistics;
 4. every ``eval.every_frames`` frames (and at the end) the deterministic policy is evaluated on the train /
    moderate / extreme corners (:func:`~torchrl_cadm.training.evaluate.make_eval_env`, a fixed seed), the
    results and learning curve are written and a checkpoint is saved atomically.
@@ -64,6 +67,7 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
 
     from torchrl_cadm.modelfree.conditioning import load_cadm_encoder, make_conditioning
     from torchrl_cadm.modelfree.policies import make_ppo_modules
+    from torchrl_cadm.modelfree.normalization import RewardScaler
 
     ctx, lo = cfg["context"], cfg["loss"]
     encoder = None
@@ -89,8 +93,9 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
                        critic_coeff=lo["critic_coeff"], loss_critic_type="l2",
                        normalize_advantage=bool(lo["normalize_advantage"]),
                        clip_value=bool(lo["clip_value"]))
+    scaler = RewardScaler(cfg["env"]["num_envs"], lo["gamma"], enabled=bool(lo["scale_rewards"]))
     return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss,
-            "policy": policy, "probe_log": probe_log}
+            "policy": policy, "probe_log": probe_log, "reward_scaler": scaler}
 
 
 def trainable_parameters(*modules: torch.nn.Module) -> list[torch.nn.Parameter]:
@@ -156,7 +161,12 @@ def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequen
     o = cfg["optim"]
     beta = float(cfg["context"]["pc_beta"])
     pop_kl = getattr(conditioning, "pop_kl", None)
-    conditioning.update_normalizer(data)
+    scaler = parts.get("reward_scaler")
+    if scaler is not None:  # the advantages and value targets see scaled rewards; the logged returns do not
+        shape = (data.shape[0], data.shape[1])
+        reward = data.get(("next", "reward"))
+        scaled = scaler(reward.reshape(shape), data.get(("next", "done")).reshape(shape))
+        data.set(("next", "reward"), scaled.reshape(reward.shape))
     acting = getattr(conditioning, "acting_mask", None)
     with noise_reuse(conditioning):
         with torch.no_grad():
@@ -189,6 +199,8 @@ def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequen
                     if k in out:
                         sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
                 steps += 1
+    # after the epochs: the next batch is collected and updated under the same statistics (first ratio 1)
+    conditioning.update_normalizer(data)
     return {k: v / steps for k, v in sums.items()}
 
 
@@ -238,7 +250,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
               flush=True)
     params = trainable_parameters(parts["actor"], parts["critic"])
     optimizer = torch.optim.Adam(params, lr=float(cfg["optim"]["lr"]), eps=float(cfg["optim"]["eps"]))
-    models = {"actor": parts["actor"], "critic": parts["critic"]}
+    models = {"actor": parts["actor"], "critic": parts["critic"], "reward_scaler": parts["reward_scaler"]}
     history: list[dict] = []
     train_curve: list[dict] = []
     probe_curve = parts["probe_log"] or []
@@ -330,6 +342,8 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             for group in optimizer.param_groups:
                 group["lr"] = lr0 * frac
             parts["loss"].clip_epsilon.copy_(clip0 * frac)
+            if parts["loss"].clip_value is not None:  # ClipPPOLoss copies clip_epsilon's value at construction
+                parts["loss"].clip_value.copy_(clip0 * frac)
             finished = episode_returns(data)
             losses = update(parts, data, buffer, optimizer, cfg, params)
             collector.update_policy_weights_()

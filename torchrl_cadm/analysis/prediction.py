@@ -72,6 +72,9 @@ def k_step_prediction_error(
                                         next_observation_key=next_observation_key, history_keys=history_keys,
                                         batch_size=batch_size, member=member)  # fmt: skip
         return err, torch.arange(data.shape[0])
+    size = int(getattr(model, "ensemble_size", 1))
+    if member is not None and not 0 <= member < size:
+        raise ValueError(f"member must be None or in [0, {size}), got {member}")
     index, mask = SegmentIndex(episode_ids(data, traj_key), horizon).segments(torch.arange(data.shape[0]))
     full = mask.all(1)
     starts, index = torch.arange(data.shape[0])[full], index[full]

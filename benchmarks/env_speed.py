@@ -175,7 +175,7 @@ def bench_task(name: str, steps: int, repeats: int, profile: bool, batch: int) -
             make_env(task, "train", num_envs=batch, seed=0, backend=backend), batched_actions)
     for run in runners.values():  # warm-up
         _time(run)
-    gc.collect()
+    gc.collect()  # a started TorchRL batched env (this task's or the last one's) raises the thread count when freed
     torch.set_num_threads(1)
     times = {k: [] for k in runners}
     for _ in range(repeats):
@@ -252,8 +252,6 @@ def main(argv=None) -> list[dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name in args.tasks:
-            gc.collect()  # the last task's envs: a started TorchRL batched env raises the thread count when closed
-            torch.set_num_threads(1)
             row = bench_task(name, args.steps, args.repeats, args.profile, args.batch)
             print(json.dumps({k: v for k, v in row.items() if not k.startswith("profile_")}), flush=True)
             results.append(row)

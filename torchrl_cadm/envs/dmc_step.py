@@ -256,6 +256,6 @@ class DMCDirectStepper(DMCLoopStepper):
             if suite._step_count >= suite._step_limit:  # the suite's time limit: a LAST step with discount 1
                 suite._reset_next_step = True
                 truncated[i] = True
-        reward = self._readers[0].reward(np.asarray(signals, dtype=np.float64))
+        reward = readers[0].reward(np.asarray(signals, dtype=np.float64))
         _set_warned(self.handles, warned)
         return obs, reward, np.zeros(n, dtype=bool), truncated, warned | ~finite

@@ -18,6 +18,12 @@ return at the selected iteration (``--select best``: the iteration with the high
 paper's model selection; ``final``: the last iteration), with the number of seeds and the paper's published
 value. Runs of different presets are never mixed: one table per preset, each saying whether it is the paper's
 protocol and, if not, how it departs from it.
+
+Trust rules (``benchmarks/_sections.py``): a section (one task under one protocol) is built only from runs of one
+commit with a clean tree, and names that commit; ``--allow-dirty`` / ``--allow-mixed-commits`` accept other runs
+and mark the section. The std is the sample std over seeds (ddof = 1), and each CaDM row gets a paired difference
+with its baseline over seeds (mean and 90 % bootstrap interval). Regenerating an unchanged table leaves the
+committed files unchanged.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
 from _meta import run_metadata  # noqa: E402
+from _sections import build_tables, format_cell, legend, run_provenance, section_markdown, write_outputs  # noqa: E402
 
 from torchrl_cadm.training.config import paper_departures, resolve_config  # noqa: E402
 from torchrl_cadm.training.methods import get_method  # noqa: E402
@@ -74,17 +81,18 @@ def _is_run_results(path: str) -> bool:
 
 def protocol_name(run: dict) -> str:
     """``"<preset>"``, plus the run's own overrides of its preset (``"cpu + protocol.num_envs=4 (...)"``)."""
-    preset = paper_departures(resolve_config({"task": run["task"], "method": run["method"], "preset": run["preset"]}))
-    extra = [d for d in run.get("protocol_departures", []) if d not in preset]
+    preset = {_setting(d) for d in paper_departures(resolve_config({"task": run["task"], "method": run["method"],
+                                                                    "preset": run["preset"]}))}
+    extra = [d for d in run.get("protocol_departures", []) if _setting(d) not in preset]
     return " + ".join([run["preset"], *extra])
 
 
-def aggregate(files: list[str], select: str = "best") -> dict:
-    """``{protocol: {"runs", "departures", "cells": {task: {label: {regime: cell}}}}}`` over completed runs.
+#: (CaDM row, its baseline row): each pair gets a paired difference over seeds
+PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"))
 
-    Runs are grouped by preset and by any override of it (see :func:`protocol_name`): protocols never mix.
-    """
-    groups: dict = defaultdict(lambda: {"runs": [], "departures": set(), "values": defaultdict(list)})
+
+def load_runs(files: list[str]) -> list[tuple[str, dict]]:
+    """``(path, run)`` of every completed, evaluated run among ``files``, each run once."""
     runs: dict[str, tuple[str, dict]] = {}
     for path in files:
         with open(path) as f:
@@ -96,35 +104,49 @@ def aggregate(files: list[str], select: str = "best") -> dict:
             print(f"note: {path} repeats {runs[name][0]}; counted once", file=sys.stderr)
             continue
         runs[name] = (path, run)
-    for path, run in runs.values():
+    return list(runs.values())
+
+
+def _setting(departure: str) -> str:
+    """``"protocol.epochs=40"`` of ``"protocol.epochs=40 (paper: 5)"``: what the run set, whatever the paper's value."""
+    return departure.split(" (paper:")[0]
+
+
+def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = False,
+              allow_mixed: bool = False) -> dict:
+    """``{protocol: {"runs", "departures", "cells": {task: {label: {regime: cell}}}, "sections": {task: ...},
+    "differences": {task: {"<ours> - <baseline>": {regime: ...}}}}}`` over completed runs.
+
+    Runs are grouped by preset and by any override of it (see :func:`protocol_name`): protocols never mix. A
+    section (one task under one protocol) must come from one commit with a clean tree
+    (:func:`_sections.check_section`); ``allow_dirty`` / ``allow_mixed`` accept such sections and mark them.
+    A cell's ``std`` is the sample standard deviation over seeds (ddof = 1).
+    """
+    groups: dict = defaultdict(lambda: {"runs": [], "departures": set(), "values": defaultdict(dict)})
+    for path, run in load_runs(files):
         group = groups[protocol_name(run)]
+        commit, dirty = run_provenance(run)
         group["runs"].append({"file": os.path.relpath(path, ROOT), "method": run["method"], "task": run["task"],
                               "seed": run["seed"], "status": run["status"],
-                              "iterations": len(run["iterations"]),
+                              "iterations": len(run["iterations"]), "commit": commit, "dirty": dirty,
                               "wall_time_s": run["metadata"]["wall_time_s"]})
         group["departures"].update(run.get("protocol_departures", []))
         entry = run["summary"][select]
         for regime, value in entry["returns"].items():
-            group["values"][(run["task"], run["method_label"], regime)].append(value["mean"])
+            group["values"][(run["task"], run["method_label"], regime)][run["seed"]] = value["mean"]
     out = {}
-    for preset, group in groups.items():
-        cells: dict = defaultdict(lambda: defaultdict(dict))
-        for (task, label, regime), values in group["values"].items():
-            paper = TABLE1.get(task, {}).get(label, {}).get(regime)
-            cells[task][label][regime] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
-                                          "n": len(values), "values": values,
-                                          "paper": list(paper) if paper else None}
-        out[preset] = {"runs": group["runs"], "departures": sorted(group["departures"]),
-                       "paper_protocol": not group["departures"], "cells": cells}
+    for protocol, group in groups.items():
+        built = build_tables(protocol, group["runs"], group["values"], TABLE1, PAIRS, REGIMES,
+                             allow_dirty=allow_dirty, allow_mixed=allow_mixed)
+        out[protocol] = {"runs": group["runs"], "departures": sorted(group["departures"]),
+                         "paper_protocol": not group["departures"], **built}
     return out
 
 
 def to_markdown(tables: dict) -> str:
     """Markdown of ``{select: aggregate(...)}``, one part per selection (best, final)."""
     lines = ["# Table 1 (model-based rows): our runs beside the paper", "",
-             "Cells: mean +- std over seeds (n = seeds) of the average evaluation return at the selected iteration; in "
-             "brackets the paper's mean +- std over 5 runs (the paper reports its best iteration). Generated by "
-             "`benchmarks/table1.py`.", ""]
+             legend() + " Generated by `benchmarks/table1.py`.", ""]
     for select, table in tables.items():
         lines += [f"# {select} iteration", ""]
         lines += _markdown_part(table)
@@ -140,7 +162,8 @@ def _markdown_part(table: dict) -> list[str]:
         else:
             lines.append("Protocol: **not the paper's**; it departs in: " + "; ".join(group["departures"]) + ".")
         for task, rows in sorted(group["cells"].items()):
-            lines += ["", f"### {task}", "", "| method | " + " | ".join(REGIMES) + " |",
+            head, tail = section_markdown(group["sections"][task], group["differences"].get(task), REGIMES)
+            lines += ["", f"### {task}", "", *head, "| method | " + " | ".join(REGIMES) + " |",
                       "|---|" + "---|" * len(REGIMES)]
             # every Table 1 row (those without runs show the paper's value only), then any other method
             labels = [*ROW_ORDER, *sorted(set(rows) - set(ROW_ORDER))]
@@ -153,8 +176,9 @@ def _markdown_part(table: dict) -> list[str]:
                         cells.append(f"not run [{paper[0]:.1f} +- {paper[1]:.1f}]" if paper else "-")
                         continue
                     paper = f" [{c['paper'][0]:.1f} +- {c['paper'][1]:.1f}]" if c["paper"] else ""
-                    cells.append(f"{c['mean']:.1f} +- {c['std']:.1f} (n={c['n']}){paper}")
+                    cells.append(format_cell(c["mean"], c["std"], c["n"]) + paper)
                 lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            lines += tail
         lines.append("")
     return lines
 
@@ -215,6 +239,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--runs-root", default=os.path.join(HERE, "results", "tmp", "table1"))
     parser.add_argument("--launcher", default=None, help="hydra launcher plugin, e.g. submitit_slurm")
     parser.add_argument("--override", action="append", default=[], help="extra hydra override for the sweep")
+    parser.add_argument("--allow-dirty", action="store_true",
+                        help="accept runs from a tree with uncommitted changes (their sections are marked)")
+    parser.add_argument("--allow-mixed-commits", action="store_true",
+                        help="accept sections whose runs come from different commits (they are marked)")
     args = parser.parse_args(argv)
     paths = list(args.paths)
     if args.sweep:
@@ -224,15 +252,12 @@ def main(argv: list[str] | None = None) -> dict:
     if args.copy_to:
         files = copy_results(files, args.copy_to)
     selects = ("best", "final") if args.select == "both" else (args.select,)
-    tables = {select: aggregate(files, select) for select in selects}
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out + ".md", "w") as f:
-        f.write(to_markdown(tables))
+    tables = {select: aggregate(files, select, allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed_commits)
+              for select in selects}
     result = {"metadata": run_metadata(sys.argv if argv is None else ["benchmarks/table1.py", *argv], start),
               "select": selects[0], "tables": tables[selects[0]], "by_selection": tables}
-    with open(args.out + ".json", "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"{len(files)} runs -> {args.out}.md / .json")
+    written = write_outputs(args.out, to_markdown(tables), result)
+    print(f"{len(files)} runs -> {args.out}.md / .json" + ("" if written else " (unchanged: files left as they are)"))
     return result
 
 

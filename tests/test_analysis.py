@@ -31,7 +31,7 @@ class NewestDeltaEncoder(torch.nn.Module):
         super().__init__()
         self.history_length, self.ensemble_size, self.context_dim, self.calls = history_length, ensemble_size, 2, 0
 
-    def encode(self, delta, action):
+    def encode(self, delta, action, mask=None):
         self.calls += 1
         newest = delta[..., -1, 0]
         member = torch.arange(self.ensemble_size, dtype=delta.dtype).view(-1, *([1] * newest.dim()))
@@ -253,7 +253,7 @@ class DriftEncoder(torch.nn.Module):
 
     history_length, ensemble_size, context_dim = 2, 1, 1
 
-    def encode(self, delta, action):
+    def encode(self, delta, action, mask=None):
         return (delta[..., -1, :] - action[..., -1, :]).unsqueeze(0)
 
 

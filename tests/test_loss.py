@@ -136,7 +136,8 @@ def test_nll_and_logvar_bounds_for_probabilistic_members(data):
     seg = _segments(data, torch.tensor([[1, 5], [14, 30]]))  # [E=2, B=2, M]
     out = loss(seg)
     obs, act, nxt = (seg.get(k) for k in ("observation", "action", ("next", "observation")))
-    z = enc.encode(seg["history", "observation_delta"][:, :, 0], seg["history", "action"][:, :, 0], members_leading=True)
+    z = enc.encode(seg["history", "observation_delta"][:, :, 0], seg["history", "action"][:, :, 0], members_leading=True,
+                   mask=seg["history", "mask"][:, :, 0])
     mean, logvar = fwd.normalized_output(obs, act, z.unsqueeze(-2))
     target = fwd.normalized_target(obs, nxt)
     expected = ((mean - target).pow(2) * torch.exp(-logvar) + logvar).mean(-1).flatten(1).mean(-1).sum()

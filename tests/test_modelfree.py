@@ -185,7 +185,7 @@ class _MeanDeltaEncoder(torch.nn.Module):
         super().__init__()
         self.w = torch.nn.Parameter(torch.ones(()))
 
-    def encode(self, delta, action):
+    def encode(self, delta, action, mask=None):
         return (self.w * torch.stack([delta.mean((-1, -2)), action.mean((-1, -2))], -1)).unsqueeze(0)
 
 
@@ -411,7 +411,8 @@ def test_table2_averages_each_runs_best_evaluation_over_seeds(tmp_path):
 
         run = {"method": "stacked_ppo", "method_label": "Stacked PPO", "task": "cartpole", "seed": seed,
                "preset": "ppo", "status": "complete", "frames": 200, "protocol_departures": ["x=1 (paper: 2)"],
-               "metadata": {"wall_time_s": 2.0}, "iterations": iterations, "summary": summarize_run(iterations)}
+               "metadata": {"wall_time_s": 2.0, "commit": "abc", "git_dirty": False}, "iterations": iterations,
+               "summary": summarize_run(iterations)}
         with open(tmp_path / f"s{seed}.json", "w") as f:
             json.dump(run, f)
     files = table2.find_results([str(tmp_path)])
@@ -420,7 +421,7 @@ def test_table2_averages_each_runs_best_evaluation_over_seeds(tmp_path):
     assert cells["extreme"]["mean"] == -40.0
     assert cells["train"]["paper"] == [198.6, 1.7]
     md = table2.to_markdown({"best": table2.aggregate(files)})
-    assert "| Stacked PPO | 40.0 +- 10.0 (n=2) [198.6 +- 1.7]" in md and "| PPO + EP | not run" in md
+    assert "| Stacked PPO | 40.0 +- 14.1 (n=2) [198.6 +- 1.7]" in md and "| PPO + EP | not run" in md
 
 
 # ------------------------------------------------------------------ PPO + EP

@@ -208,7 +208,8 @@ def test_context_encoder_keys_and_shapes_through_tensordict():
     assert out["context"].shape == (6, 3, 7)
     torch.testing.assert_close(out["context"].movedim(1, 0), enc.encode(delta, act))
     enc.set_keys(context=("agent", "z"), action="past_actions")
-    assert enc.in_keys == [("history", "observation_delta"), "past_actions"] and enc.out_keys == [("agent", "z")]
+    assert enc.in_keys == [("history", "observation_delta"), "past_actions", ("history", "mask")]
+    assert enc.out_keys == [("agent", "z")]
     td2 = TensorDict({("history", "observation_delta"): delta, "past_actions": act}, [6])
     assert enc(td2)["agent", "z"].shape == (6, 3, 7)
     ctor = ContextEncoder(TASK.obs_dim, TASK.action_dim, 5, delta_key="d", action_key="a", context_key="c")

@@ -152,10 +152,11 @@ def test_bad_config_fails_fast_with_clear_message(tmp_path, over, message):
 def test_presets_paper_protocol_values():
     classic = resolve_config({"task": "cartpole", "method": "cadm_pets", "preset": "paper"})
     mujoco = resolve_config({"task": "halfcheetah", "method": "pets", "preset": "paper"})
-    for cfg in (classic, mujoco):
+    for cfg, batch in ((classic, 256), (mujoco, 32)):  # CaDM: 256 one-step samples; PE-TS (run_pets.py): 32
         p = cfg["protocol"]
         assert (p["iterations"], p["episodes_per_iteration"], p["epochs"], p["batch_size"], p["lr"]) == (
-            20, 10, 5, 256, 1e-3)
+            20, 10, 5, batch, 1e-3)
+        assert p["batch_unit"] == "sample"
         assert p["random_first_iteration"] and p["eval_every"] == 1 and p["eval_episodes_per_corner"] == 10
         assert cfg["planner"]["horizon"] == 30 and cfg["planner"]["particles"] == 20
         assert cfg["model"]["ensemble_size"] == 5 and cfg["model"]["probabilistic"]
@@ -219,7 +220,7 @@ def _load_table1():
     return module
 
 
-def _fake_run(path, method, label, seed, train_returns, moderate, extra=()):
+def _fake_run(path, method, label, seed, train_returns, moderate, extra=(), commit="c0ffee", dirty=False):
     extra = list(extra)
     iterations = [{"iteration": i, "eval": {"train": {"mean": t, "std": 0.0}, "moderate": {"mean": m, "std": 0.0}}}
                   for i, (t, m) in enumerate(zip(train_returns, moderate))]
@@ -229,7 +230,8 @@ def _fake_run(path, method, label, seed, train_returns, moderate, extra=()):
 
     departures = paper_departures(resolve_config({"task": "pendulum", "method": method, "preset": "cpu"}))
     run = {"method": method, "method_label": label, "task": "pendulum", "seed": seed, "preset": "cpu",
-           "status": "complete", "metadata": {"wall_time_s": 1.0}, "protocol_departures": departures + extra,
+           "status": "complete", "metadata": {"wall_time_s": 1.0, "commit": commit, "git_dirty": dirty},
+           "protocol_departures": departures + extra,
            "iterations": iterations, "summary": summarize_run(iterations)}
     path.write_text(json.dumps(run))
 
@@ -243,20 +245,22 @@ def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
     _fake_run(tmp_path / "running.json", "cadm_vanilla", "Vanilla + CaDM", 2, [0], [0])
     running = json.loads((tmp_path / "running.json").read_text())
     (tmp_path / "running.json").write_text(json.dumps({**running, "status": "running"}))  # left out
-    _fake_run(tmp_path / "c.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-1], [-1], extra=["protocol.num_envs=4"])
+    _fake_run(tmp_path / "c.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-1], [-1], extra=["protocol.num_envs=2"])
     (tmp_path / "copy").mkdir()
     (tmp_path / "copy" / "a.json").write_text((tmp_path / "a.json").read_text())  # the same run twice
     out = table1.main([str(tmp_path), "--out", str(tmp_path / "t1")])
     cell = out["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]
-    assert (cell["mean"], cell["std"], cell["n"]) == (-600.0, 100.0, 2)
+    assert (cell["mean"], cell["n"]) == (-600.0, 2)
+    assert cell["std"] == pytest.approx(141.421, abs=1e-3)  # the sample std (ddof = 1)
     assert cell["paper"] == [-593.7, 48.6]
     copied = table1.copy_results(table1.find_results([str(tmp_path)]), str(tmp_path / "kept"))
     assert len(set(copied)) == 3  # distinct names per method / task / protocol / seed
     final = table1.main([str(tmp_path), "--select", "final", "--out", str(tmp_path / "t2")])
     assert final["tables"]["cpu"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["mean"] == -300.0
-    assert out["tables"]["cpu + protocol.num_envs=4"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["n"] == 1
+    assert out["tables"]["cpu + protocol.num_envs=2"]["cells"]["pendulum"]["Vanilla + CaDM"]["moderate"]["n"] == 1
     md = (tmp_path / "t1.md").read_text()
-    assert "-600.0 +- 100.0 (n=2) [-593.7 +- 48.6]" in md and "not the paper's" in md
+    assert "-600.0 +- 141.4 (n=2) [-593.7 +- 48.6]" in md and "not the paper's" in md
+    assert "Runs from commit `c0ffee`, clean tree." in md
     assert json.loads((tmp_path / "t1.json").read_text())["metadata"]["command"].startswith("python ")
 
 
@@ -291,3 +295,38 @@ def test_evaluation_resets_the_planner_inside_the_policy():
     planner = parts.policy[-1]
     planner._prev_mean = torch.ones(1)
     assert reset_planners(parts.policy) == 1 and planner._prev_mean is None
+
+
+def test_table1_refuses_dirty_or_mixed_sections_unless_told_and_then_marks_them(tmp_path):
+    table1 = _load_table1()
+    _fake_run(tmp_path / "a.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-300], [-500], commit="aaa")
+    _fake_run(tmp_path / "b.json", "cadm_vanilla", "Vanilla + CaDM", 1, [-300], [-500], commit="bbb")
+    with pytest.raises(SystemExit, match="2 commits"):
+        table1.main([str(tmp_path), "--out", str(tmp_path / "t")])
+    out = table1.main([str(tmp_path), "--out", str(tmp_path / "t"), "--allow-mixed-commits"])
+    assert out["tables"]["cpu"]["sections"]["pendulum"]["marks"] == ["runs from 2 commits"]
+    assert "**marked: runs from 2 commits**" in (tmp_path / "t.md").read_text()
+    _fake_run(tmp_path / "b.json", "cadm_vanilla", "Vanilla + CaDM", 1, [-300], [-500], commit="aaa", dirty=True)
+    with pytest.raises(SystemExit, match="uncommitted changes"):
+        table1.main([str(tmp_path), "--out", str(tmp_path / "t")])
+    marked = table1.main([str(tmp_path), "--out", str(tmp_path / "t"), "--allow-dirty"])
+    assert [os.path.basename(f) for f in marked["tables"]["cpu"]["sections"]["pendulum"]["dirty_runs"]] == ["b.json"]
+
+
+def test_table1_pairs_cadm_with_its_baseline_and_leaves_an_unchanged_table_alone(tmp_path):
+    table1 = _load_table1()
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    for seed, (ours, base) in enumerate(((-400, -500), (-380, -520), (-450, -470))):
+        _fake_run(runs / f"c{seed}.json", "cadm_vanilla", "Vanilla + CaDM", seed, [0], [ours])
+        _fake_run(runs / f"v{seed}.json", "vanilla_dm", "Vanilla DM", seed, [0], [base])
+    out = table1.main([str(runs), "--out", str(tmp_path / "t")])
+    diff = out["tables"]["cpu"]["differences"]["pendulum"]["Vanilla + CaDM - Vanilla DM"]["moderate"]
+    assert diff["mean"] == pytest.approx(((-400 + 500) + (-380 + 520) + (-450 + 470)) / 3)
+    assert diff["n"] == 3 and 0 < diff["low"] <= diff["mean"] <= diff["high"]
+    assert out["tables"]["cpu"]["differences"]["pendulum"]["Vanilla + CaDM - Vanilla DM"]["train"]["mean"] == 0
+    md_path, json_path = tmp_path / "t.md", tmp_path / "t.json"
+    assert "| Vanilla + CaDM - Vanilla DM |" in md_path.read_text() and "(real)" in md_path.read_text()
+    before = (md_path.read_bytes(), json_path.read_bytes())
+    table1.main([str(runs), "--out", str(tmp_path / "t")])  # nothing changed: nothing rewritten
+    assert (md_path.read_bytes(), json_path.read_bytes()) == before

@@ -34,7 +34,9 @@ def test_tiny_run_end_to_end(tmp_path, method, task):
     on_disk = json.loads((tmp_path / "run" / "results.json").read_text())
     assert on_disk["summary"] == out["summary"] and (tmp_path / "run" / "learning_curve.png").exists()
     fit = out["iterations"][-1]["fit"]
-    assert all(map(torch.isfinite, torch.tensor(fit["train_loss"] + fit["valid_loss"])))
+    assert all(map(torch.isfinite, torch.tensor(fit["train_loss"])))
+    # tiny's 2 episodes are too few to hold one out (at most 10 % of the episodes are): all go to training
+    assert fit["num_valid_episodes"] == 0 and all(map(torch.isnan, torch.tensor(fit["valid_loss"])))
     extra = {"grbal": "train/post_adaptation_mse", "rebal": "train/last_step_mse"}[method]
     assert extra in fit["metrics"]  # the method's own loss ran inside fit_model
 
@@ -145,6 +147,6 @@ def test_table1_lists_all_seven_rows(tmp_path):
     md = (tmp_path / "t1.md").read_text()
     for label in table1.ROW_ORDER:
         assert f"| {label} |" in md
-    assert "| GrBAL | -200.0 +- 0.0 (n=1) [-726.8 +- 322.6]" in md
+    assert "| GrBAL | -200.0 (n=1) [-726.8 +- 322.6]" in md
     assert "| ReBAL | not run [-460.4 +- 74.5]" in md
     assert [get_method(m).label for m in table1.TABLE1_METHODS] == list(table1.ROW_ORDER)

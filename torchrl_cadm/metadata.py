@@ -22,6 +22,39 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip()
 
 
+_VECTOR_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_info() -> dict:
+    """The CPU model and which of its vector extensions matter for matmul speed (AVX2 / AVX-512 / AMX).
+
+    Machines of one kind differ up to 10x in fp32 matmul throughput (and 25x more in bf16 without AMX), so
+    every results file records this. Read from ``/proc/cpuinfo`` (Linux); ``None`` entries elsewhere.
+
+    Example:
+        >>> sorted(cpu_info())
+        ['cpu_model', 'cpu_vector_extensions']
+    """
+    model, flags = None, None
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model is None:
+                    model = value.strip()
+                elif key == "flags" and flags is None:
+                    flags = set(value.split())
+                if model is not None and flags is not None:
+                    break
+    except OSError:
+        pass
+    if model is None:
+        model = platform.processor() or None
+    return {"cpu_model": model,
+            "cpu_vector_extensions": None if flags is None else [f for f in _VECTOR_FLAGS if f in flags]}
+
+
 def run_metadata(argv: Sequence[str], start_time: float) -> dict:
     """Describe a run: the exact command, git commit (and whether the tree had changes), date, machine, wall time.
 
@@ -31,7 +64,7 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
 
     Returns:
         a JSON-serializable dict with keys ``command``, ``commit``, ``git_dirty``, ``date`` (UTC, ISO 8601),
-        ``platform``, ``cpu_count``, ``torch_version``, ``torch_threads``, ``python_version`` and ``wall_time_s``.
+        ``platform``, ``cpu_count``, ``cpu_model``, ``cpu_vector_extensions`` (see :func:`cpu_info`), ``torch_version``, ``torch_threads``, ``python_version`` and ``wall_time_s``.
 
     Example:
         >>> import sys, time
@@ -47,6 +80,7 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
         "cpu_count": os.cpu_count(),
+        **cpu_info(),
         "torch_version": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "python_version": platform.python_version(),

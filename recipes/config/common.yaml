@@ -17,8 +17,10 @@ protocol:
   episodes_per_iteration: null  # paper 10
   num_envs: null                # collection envs stepped together; paper 10
   random_first_iteration: null  # paper true
-  epochs: null                  # paper 5
-  batch_size: null              # segments per member per step; paper 256
+  epochs: null                  # paper 5 (GrBAL 100, ReBAL 50: learning_to_adapt)
+  batch_size: null              # units (batch_unit) per member per step; paper 256 (CaDM, Stacked DM), 32 (Vanilla DM, PE-TS), 10 (GrBAL, ReBAL)
+  batch_unit: null              # segment | sample | window (grbal) | episode (rebal); paper: as the original code
+                                # (sample; grbal window; rebal episode), cpu / tiny: segment
   lr: null                      # Adam; paper 1e-3
   valid_fraction: null          # held-out episodes; paper 0.1
   eval_episodes_per_corner: null  # paper 10

@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_cadm.analysis.collect import collect_transitions
-from torchrl_cadm.data.buffer import HISTORY_KEYS
+from torchrl_cadm.data.buffer import HISTORY_KEYS, history_inputs
 from torchrl_cadm.data.segments import TRAJ_KEY, episode_ids
 
 
@@ -112,7 +112,7 @@ def encode_contexts(
     *,
     member: int | None = 0,
     batch_size: int = 4096,
-    history_keys: tuple[NestedKey, NestedKey] = HISTORY_KEYS[:2],
+    history_keys: tuple[NestedKey, ...] = HISTORY_KEYS,
 ) -> torch.Tensor:
     """The context of every row of ``data`` from its stored history: ``[N, context_dim]``.
 
@@ -122,7 +122,7 @@ def encode_contexts(
         data: flat ``[N]`` tensordict with the history keys.
         member: which member's encoder for ensembles (``None``: the mean over members).
         batch_size: rows per ``encode`` call.
-        history_keys: the delta and action keys.
+        history_keys: the delta, action and mask keys.
 
     Example:
         >>> from torchrl_cadm.modules import ContextEncoder
@@ -140,8 +140,8 @@ def encode_contexts(
     device = param.device if param is not None else torch.device("cpu")
     out = []
     for chunk in data.reshape(-1).split(batch_size):
-        delta, action = (chunk.get(k).to(device) for k in history_keys)
-        z = encoder.encode(delta, action.to(delta.dtype))  # [E, n, ctx]
+        delta, action, mask = history_inputs(chunk.to(device), history_keys)
+        z = encoder.encode(delta, action, mask=mask)  # [E, n, ctx]
         out.append((z.mean(0) if member is None else z[member]).cpu())
     return torch.cat(out)
 
@@ -186,7 +186,7 @@ def contexts_from_data(
     data = data[keep]
     physics = data.get(physics_key)
     phys = {k: physics.get(k).float() for k in physics.keys()}
-    context = encode_contexts(encoder, data, member=member, batch_size=batch_size, history_keys=history_keys[:2])
+    context = encode_contexts(encoder, data, member=member, batch_size=batch_size, history_keys=history_keys)
     ids = episode_ids(data, traj_key)
     return ContextSamples(context, phys, ids, torch.zeros(len(ids), dtype=torch.long), (str(regime),))
 

@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_cadm.analysis.collect import select_episodes
-from torchrl_cadm.data.buffer import HISTORY_KEYS
+from torchrl_cadm.data.buffer import HISTORY_KEYS, history_inputs
 from torchrl_cadm.data.segments import TRAJ_KEY, episode_ids
 from torchrl_cadm.planners import model_api
 
@@ -27,11 +27,13 @@ def model_device(module) -> torch.device:
     return torch.device("cpu") if param is None else param.device
 
 
-def history_context(encoder, delta: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
-    """Member-leading context ``[E, *B, ctx]`` of histories ``[*B, K, .]`` (``None`` without encoder)."""
+def history_context(encoder, delta: torch.Tensor, action: torch.Tensor,
+                    mask: torch.Tensor | None = None) -> torch.Tensor | None:
+    """Member-leading context ``[E, *B, ctx]`` of histories ``[*B, K, .]`` with their ``[*B, K]`` real-slot ``mask``
+    (``None`` without encoder)."""
     if encoder is None:
         return None
-    return encoder.encode(delta, action.to(delta.dtype))
+    return encoder.encode(delta, action.to(delta.dtype), mask=mask)
 
 
 @torch.no_grad()
@@ -107,7 +109,7 @@ def compare_rollout(
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
     next_observation_key: NestedKey = ("next", "observation"),
-    history_keys: tuple[NestedKey, NestedKey] = HISTORY_KEYS[:2],
+    history_keys: tuple[NestedKey, ...] = HISTORY_KEYS,
     physics_key: str = "physics",
     traj_key: NestedKey = TRAJ_KEY,
 ) -> RolloutComparison:
@@ -153,8 +155,7 @@ def compare_rollout(
     actions = ep.get(action_key)[start : start + horizon].unsqueeze(0)
     context = None
     if encoder is not None:
-        delta, hist_action = (ep.get(k)[start : start + 1] for k in history_keys)
-        context = history_context(encoder, delta, hist_action)
+        context = history_context(encoder, *history_inputs(ep[start : start + 1], history_keys))
     pred = open_loop(model, s0, actions, context, sample=sample)[:, 0]  # [E, H, D]
     true = torch.cat([s0, ep.get(next_observation_key)[start : start + horizon]])
     predicted = torch.cat([s0.unsqueeze(0).expand(pred.shape[0], 1, -1), pred], dim=1)

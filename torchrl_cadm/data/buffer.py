@@ -33,6 +33,25 @@ HISTORY_KEYS: tuple[NestedKey, ...] = (
 SEGMENT_MASK_KEY = "segment_mask"
 
 
+def history_inputs(data: TensorDictBase, history_keys: Sequence[NestedKey] = HISTORY_KEYS):
+    """``(delta, action, mask)`` of the history entries of ``data`` (what an encoder's ``encode`` takes).
+
+    ``history_keys`` are the delta, action and (optionally) mask keys; the action is cast to the delta's dtype
+    and the mask is ``None`` when its key is absent (every slot then counts as real).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("history", "observation_delta"): torch.zeros(2, 3, 1),
+        ...                  ("history", "action"): torch.zeros(2, 3, 1, dtype=torch.int64)}, [2])
+        >>> [None if x is None else x.dtype for x in history_inputs(td)]
+        [torch.float32, torch.float32, None]
+    """
+    delta = data.get(history_keys[0])
+    action = data.get(history_keys[1]).to(delta.dtype)
+    mask = data.get(history_keys[2], None) if len(history_keys) > 2 else None
+    return delta, action, (None if mask is None else mask.bool())
+
+
 def gather_segments(
     data: TensorDictBase,
     index: torch.Tensor,
@@ -41,11 +60,12 @@ def gather_segments(
     keys: Iterable[NestedKey] | None = None,
     history_keys: Sequence[NestedKey] = HISTORY_KEYS,
     mask_key: NestedKey = SEGMENT_MASK_KEY,
+    history_index: torch.Tensor | None = None,
 ) -> TensorDictBase:
     """Gather segments ``index`` (shape ``[*S, M]``) from a flat ``[N]`` tensordict.
 
-    The history keys are read only at each segment's first step and expanded (a view, no copy) over
-    the M steps, since the loss reads the history of step 0 only.
+    The history keys are read only at each segment's first step (or at ``history_index``) and expanded
+    (a view, no copy) over the M steps, since the loss reads the history of step 0 only.
 
     Args:
         data: flat ``[N]`` tensordict of transitions.
@@ -54,6 +74,9 @@ def gather_segments(
         keys: keys to gather (default: all leaves of ``data``); history keys among them are handled as above.
         history_keys: keys gathered at the first step only.
         mask_key: where to write ``mask``.
+        history_index: ``[*S]`` storage indices to read the history keys at (default ``index[..., 0]``).
+            ``fit_model(batch_unit="sample")`` gathers one-step samples ``[B, 1]`` at step ``t + j`` of a
+            segment with the history of its start ``t``, the context that step is trained with.
 
     Returns:
         a ``[*S, M]`` tensordict.
@@ -66,14 +89,23 @@ def gather_segments(
         >>> seg = gather_segments(td, *idx.segments(torch.tensor([2, 3])))
         >>> seg["observation"].squeeze(-1).tolist(), seg["segment_mask"].tolist()
         ([[2.0, 2.0], [3.0, 4.0]], [[True, False], [True, True]])
+        >>> one = gather_segments(td, torch.tensor([[4]]), torch.ones(1, 1, dtype=torch.bool),
+        ...                       history_keys=["observation"], history_index=torch.tensor([3]))
+        >>> one["observation"].flatten().tolist()  # read at the history index 3, not at step 4
+        [3.0]
     """
     leaves = list(data.keys(True, True)) if keys is None else list(keys)
     present = set(data.keys(True, True))
     hist = [k for k in leaves if k in history_keys and k in present]
     rest = [k for k in leaves if k not in history_keys and k in present and k != mask_key]
     out = data.select(*rest)[index]
+    if history_index is None:
+        history_index = index[..., 0]
+    elif tuple(history_index.shape) != tuple(index.shape[:-1]):
+        raise ValueError(f"history_index must have the shape of index without its last dim, "
+                         f"{tuple(index.shape[:-1])}; got {tuple(history_index.shape)}")
     if hist:
-        first = data.select(*hist)[index[..., 0]]
+        first = data.select(*hist)[history_index]
         for key in hist:
             value = first.get(key)
             out.set(key, value.unsqueeze(index.ndim - 1).expand(*index.shape, *value.shape[index.ndim - 1 :]))

@@ -137,23 +137,28 @@ class SegmentIndex:
         """Split the segment starts into train and held-out sets by whole episodes.
 
         Segments of one episode overlap in their transitions, so a split by segment would put the same
-        transitions on both sides; a split by episode does not. With at least two episodes both sides get
-        at least one episode when ``0 < valid_fraction < 1``.
+        transitions on both sides; a split by episode does not. ``floor(valid_fraction * num_episodes)``
+        episodes are held out, so the held-out share of the episodes never exceeds ``valid_fraction``: with
+        fewer than ``1 / valid_fraction`` episodes nothing is held out, and small data all go to training.
 
         Args:
-            valid_fraction: fraction of episodes held out, in ``[0, 1)``.
+            valid_fraction: largest fraction of episodes held out, in ``[0, 1)``.
             generator: optional torch generator for the episode permutation.
 
         Returns:
             ``(train_starts, valid_starts)``: 1-d tensors of storage indices.
+
+        Example:
+            >>> idx = SegmentIndex(torch.arange(20).repeat_interleave(3), segment_length=2)
+            >>> [t.numel() for t in idx.split_by_episode(0.1)]
+            [54, 6]
+            >>> [t.numel() for t in SegmentIndex(torch.arange(9), 1).split_by_episode(0.1)]
+            [9, 0]
         """
         if not 0.0 <= valid_fraction < 1.0:
             raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
-        n_valid = int(round(valid_fraction * self.num_episodes))
-        if valid_fraction > 0 and self.num_episodes >= 2:
-            n_valid = min(max(n_valid, 1), self.num_episodes - 1)
-        else:
-            n_valid = 0
+        # the small epsilon keeps e.g. 0.3 * 10 from flooring to 2
+        n_valid = min(int(valid_fraction * self.num_episodes + 1e-9), max(self.num_episodes - 1, 0))
         perm = torch.randperm(self.num_episodes, generator=generator)
         is_valid_episode = torch.zeros(self.num_episodes, dtype=torch.bool)
         is_valid_episode[perm[:n_valid]] = True

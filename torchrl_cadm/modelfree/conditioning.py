@@ -172,7 +172,7 @@ class CaDMContextInput(PolicyInput):
 
     Args:
         task: the task.
-        encoder: the pretrained encoder (``encode(delta, action) -> [E, *B, context_dim]``).
+        encoder: the pretrained encoder (``encode(delta, action, mask=) -> [E, *B, context_dim]``).
         **kwargs: as :class:`PolicyInput`.
 
     Example:
@@ -198,7 +198,8 @@ class CaDMContextInput(PolicyInput):
 
     def extra_features(self, td: TensorDictBase) -> torch.Tensor:
         with torch.no_grad():
-            z = self.encoder.encode(td.get(self._keys["observation_delta"]), td.get(self._keys["action"]).float())
+            z = self.encoder.encode(td.get(self._keys["observation_delta"]), td.get(self._keys["action"]).float(),
+                                    mask=td.get(self._keys["mask"], None))
         return z[0]
 
 

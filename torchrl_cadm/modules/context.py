@@ -6,6 +6,8 @@ Both read the history keys written by ``TransitionHistory`` (``("history", "obse
 first in each block (the original code's layout). History actions are normalized with an action
 :class:`Normalizer` (pass the world model's ``action_normalizer`` to share its statistics); deltas are
 raw by default, as in the original (``normalize_delta=True`` normalizes them with their own statistics).
+Padding slots (``("history", "mask")`` false) are zero *after* normalization, so they contribute nothing to
+the context whatever values a history transform wrote there.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class _HistoryEncoderBase(KeyedModule):
         delta_key: NestedKey,
         action_key: NestedKey,
         context_key: NestedKey,
+        mask_key: NestedKey = ("history", "mask"),
     ):
         super().__init__()
         if history_length < 1 or ensemble_size < 1:
@@ -49,10 +52,10 @@ class _HistoryEncoderBase(KeyedModule):
         self._owns_action_normalizer = action_normalizer is None
         self.action_normalizer = Normalizer(self.action_dim) if action_normalizer is None else action_normalizer
         self.delta_normalizer = Normalizer(self.obs_dim, identity=not self.normalize_delta)
-        self._init_keys(observation_delta=delta_key, action=action_key, context=context_key)
+        self._init_keys(observation_delta=delta_key, action=action_key, mask=mask_key, context=context_key)
 
     def _key_lists(self):
-        return [self._keys["observation_delta"], self._keys["action"]], [self._keys["context"]]
+        return [self._keys["observation_delta"], self._keys["action"], self._keys["mask"]], [self._keys["context"]]
 
     def share_action_normalizer(self, normalizer: Normalizer) -> None:
         """Normalize history actions with ``normalizer`` (e.g. the world model's ``action_normalizer``, fitted by
@@ -76,21 +79,30 @@ class _HistoryEncoderBase(KeyedModule):
         if self._owns_action_normalizer:
             self.action_normalizer.fit(action, mask)
 
-    def flat_history(self, delta: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``[..., K*obs_dim + K*act_dim]``: normalized deltas (oldest first), then normalized actions."""
+    def flat_history(self, delta: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``[..., K*obs_dim + K*act_dim]``: normalized deltas (oldest first), then normalized actions.
+
+        ``mask`` (``[..., K]`` bool, true for real slots; ``None``: all real) zeroes the padding slots after
+        normalization."""
         k = self.history_length
         if delta.shape[-2:] != (k, self.obs_dim) or action.shape[-2:] != (k, self.action_dim):
             raise ValueError(
                 f"expected history [..., {k}, {self.obs_dim}] and [..., {k}, {self.action_dim}], "
                 f"got {tuple(delta.shape)} and {tuple(action.shape)}"
             )
-        d = self.delta_normalizer.normalize(delta).flatten(-2)
-        a = self.action_normalizer.normalize(action).flatten(-2)
+        d = self.delta_normalizer.normalize(delta)
+        a = self.action_normalizer.normalize(action)
+        if mask is not None:
+            if mask.shape[-1] != k:
+                raise ValueError(f"expected a history mask [..., {k}], got {tuple(mask.shape)}")
+            keep = mask.unsqueeze(-1).to(d.dtype)
+            d, a = d * keep, a * keep
+        d, a = d.flatten(-2), a.flatten(-2)
         batch = torch.broadcast_shapes(d.shape[:-1], a.shape[:-1])
         return torch.cat([d.expand(*batch, -1), a.expand(*batch, -1)], dim=-1)
 
-    def _members_input(self, delta, action, members_leading: bool) -> torch.Tensor:
-        x = self.flat_history(delta, action)
+    def _members_input(self, delta, action, members_leading: bool, mask=None) -> torch.Tensor:
+        x = self.flat_history(delta, action, mask)
         if not members_leading:
             return x.unsqueeze(0)  # one input shared by every member
         if x.dim() < 2 or x.shape[0] not in (1, self.ensemble_size):
@@ -99,7 +111,8 @@ class _HistoryEncoderBase(KeyedModule):
             )
         return x
 
-    def encode(self, delta: torch.Tensor, action: torch.Tensor, members_leading: bool = False) -> torch.Tensor:
+    def encode(self, delta: torch.Tensor, action: torch.Tensor, members_leading: bool = False,
+               mask: torch.Tensor | None = None) -> torch.Tensor:
         """Encode histories into contexts ``[E, *batch, context_dim]``.
 
         Args:
@@ -107,13 +120,15 @@ class _HistoryEncoderBase(KeyedModule):
             action: ``[*batch, K, act_dim]`` history actions.
             members_leading: if ``True`` the inputs are ``[E (or 1), *batch, K, ...]`` and member ``e`` encodes
                 row ``e`` (per-member bootstrap batches); otherwise every member encodes the same batch.
+            mask: ``[*batch, K]`` bool, true for real slots (``None``: every slot is real); padding slots
+                contribute nothing.
         """
         raise NotImplementedError
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         delta = tensordict.get(self._keys["observation_delta"])
         action = tensordict.get(self._keys["action"])
-        z = self.encode(delta, action)  # [E, *B, ctx]
+        z = self.encode(delta, action, mask=tensordict.get(self._keys["mask"], None))  # [E, *B, ctx]
         z = z[0] if self.ensemble_size == 1 else z.movedim(0, -2)
         tensordict.set(self._keys["context"], z)
         return tensordict
@@ -136,8 +151,9 @@ class ContextEncoder(_HistoryEncoderBase):
         weight_decays: per layer (``len(hidden) + 1``); default the reference (2.5e-5, 5e-5, 7.5e-5) + 7.5e-5.
         action_normalizer: a :class:`Normalizer` to share (the world model's ``action_normalizer``); default own.
         normalize_delta: normalize the history deltas with fitted statistics (default raw, as the original).
-        delta_key, action_key, context_key: tensordict keys (also settable with ``set_keys(observation_delta=...,
-            action=..., context=...)``).
+        delta_key, action_key, context_key, mask_key: tensordict keys (also settable with
+            ``set_keys(observation_delta=..., action=..., mask=..., context=...)``); a missing mask entry means
+            every slot is real.
 
     Example:
         >>> from tensordict import TensorDict
@@ -165,10 +181,11 @@ class ContextEncoder(_HistoryEncoderBase):
         delta_key: NestedKey = ("history", "observation_delta"),
         action_key: NestedKey = ("history", "action"),
         context_key: NestedKey = "context",
+        mask_key: NestedKey = ("history", "mask"),
     ):
         super().__init__(
             obs_dim, action_dim, history_length, ensemble_size, action_normalizer, normalize_delta,
-            delta_key, action_key, context_key,
+            delta_key, action_key, context_key, mask_key,
         )  # fmt: skip
         self.context_dim = int(context_dim)
         hidden = tuple(hidden)
@@ -176,8 +193,9 @@ class ContextEncoder(_HistoryEncoderBase):
             weight_decays = layer_decays(ENCODER_HIDDEN_DECAYS, ENCODER_HEAD_DECAY, len(hidden))
         self.net = EnsembleMLP(self.input_dim, self.context_dim, hidden, activation, self.ensemble_size, weight_decays)
 
-    def encode(self, delta: torch.Tensor, action: torch.Tensor, members_leading: bool = False) -> torch.Tensor:
-        return self.net(self._members_input(delta, action, members_leading))
+    def encode(self, delta: torch.Tensor, action: torch.Tensor, members_leading: bool = False,
+               mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.net(self._members_input(delta, action, members_leading, mask))
 
     encode.__doc__ = _HistoryEncoderBase.encode.__doc__
 
@@ -194,7 +212,7 @@ class StackedHistoryEncoder(_HistoryEncoderBase):
 
     Args:
         obs_dim, action_dim, history_length, ensemble_size, action_normalizer, delta_key, action_key,
-        context_key: as in :class:`ContextEncoder`.
+        context_key, mask_key: as in :class:`ContextEncoder`.
         normalize_delta: normalize the history deltas (default ``True``).
 
     Example:
@@ -216,15 +234,17 @@ class StackedHistoryEncoder(_HistoryEncoderBase):
         delta_key: NestedKey = ("history", "observation_delta"),
         action_key: NestedKey = ("history", "action"),
         context_key: NestedKey = "context",
+        mask_key: NestedKey = ("history", "mask"),
     ):
         super().__init__(
             obs_dim, action_dim, history_length, ensemble_size, action_normalizer, normalize_delta,
-            delta_key, action_key, context_key,
+            delta_key, action_key, context_key, mask_key,
         )  # fmt: skip
         self.context_dim = self.input_dim
 
-    def encode(self, delta: torch.Tensor, action: torch.Tensor, members_leading: bool = False) -> torch.Tensor:
-        x = self._members_input(delta, action, members_leading)
+    def encode(self, delta: torch.Tensor, action: torch.Tensor, members_leading: bool = False,
+               mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = self._members_input(delta, action, members_leading, mask)
         return x.expand(self.ensemble_size, *x.shape[1:])
 
     encode.__doc__ = _HistoryEncoderBase.encode.__doc__

@@ -24,6 +24,10 @@ members as in the original): MSE of normalized targets for deterministic models,
 ``loss_logvar_bounds = 0.01 * (sum max_logvar - sum min_logvar)``. ``loss_weight_decay`` sums the
 per-layer L2 terms of the forward model, the encoder and the backward model.
 
+Batches of one-step samples ``[B, 1]`` (or ``[E, B, 1]``), each gathered at step ``t + j`` of a segment with
+the history of its start ``t`` (``fit_model(batch_unit="sample")``, the original code's ``fit``), make the masked
+mean the original's per-sample mean; :attr:`CaDMLoss.sample_steps` says which steps of a segment a mode scores.
+
 Without an encoder this is the Vanilla DM / PE-TS loss; with a ``StackedHistoryEncoder`` it is
 Stacked DM.
 """
@@ -88,7 +92,8 @@ class CaDMLoss(LossModule):
 
     Input keys (configurable with :meth:`set_keys`): ``observation``, ``action``,
     ``next_observation`` (``("next", "observation")``), ``history_observation_delta``,
-    ``history_action``, ``history_mask`` (normalizer fitting only), ``segment_mask``. A missing ``segment_mask`` means all steps are valid.
+    ``history_action``, ``history_mask`` (the real history slots: padding is left out of the context and of the
+    normalizer fit; absent means every slot is real), ``segment_mask``. A missing ``segment_mask`` means all steps are valid.
 
     Output: a TensorDict with ``loss_forward``, ``loss_backward``, ``loss_weight_decay``,
     ``loss_logvar_bounds`` and detached metrics ``mse_forward``, ``mse_backward`` (normalized-target
@@ -157,10 +162,21 @@ class CaDMLoss(LossModule):
         """Whether the backward terms are computed (a backward model and a mode that uses it)."""
         return self.backward_model is not None and self.mode in ("future_backward", "multi_step")
 
+    @property
+    def sample_steps(self) -> str | None:
+        """Which steps of a segment are independent one-step samples (for ``fit_model(batch_unit="sample")``).
+
+        ``"first"`` in ``"one_step"`` mode (step 0 only), ``"all"`` in ``"future"`` / ``"future_backward"``
+        (every valid step, each with the context of the segment's start), ``None`` in ``"multi_step"``
+        (a rollout over the segment: its steps cannot be separated).
+        """
+        return {"one_step": "first", "future": "all", "future_backward": "all"}.get(self.mode)
+
     def _set_in_keys(self) -> None:
         keys = [self.tensor_keys.observation, self.tensor_keys.action, self.tensor_keys.next_observation]
         if self.context_encoder is not None:
-            keys += [self.tensor_keys.history_observation_delta, self.tensor_keys.history_action]
+            keys += [self.tensor_keys.history_observation_delta, self.tensor_keys.history_action,
+                     self.tensor_keys.history_mask]
         self.in_keys = keys + [self.tensor_keys.segment_mask]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -193,12 +209,16 @@ class CaDMLoss(LossModule):
         if self.context_encoder is not None:
             delta = self._as_members(td.get(k.history_observation_delta)[..., 0, :, :], nd)
             hist_action = self._as_members(td.get(k.history_action)[..., 0, :, :], nd).to(delta.dtype)
-            context = self.encode(delta, hist_action).unsqueeze(-2)  # [E, B, 1, ctx]: shared over M
+            hist_mask = td.get(k.history_mask, None)
+            if hist_mask is not None:
+                hist_mask = self._as_members(hist_mask[..., 0, :], nd).bool()
+            context = self.encode(delta, hist_action, hist_mask).unsqueeze(-2)  # [E, B, 1, ctx]: shared over M
         return obs, action, next_obs, mask, context
 
-    def encode(self, delta: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Context ``[E, B, ctx]`` from member-leading histories ``[E or 1, B, K, *]``."""
-        z = self.context_encoder.encode(delta, action, members_leading=True)
+    def encode(self, delta: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Context ``[E, B, ctx]`` from member-leading histories ``[E or 1, B, K, *]`` (``mask``: ``[E or 1, B, K]``
+        real slots, or ``None``)."""
+        z = self.context_encoder.encode(delta, action, members_leading=True, mask=mask)
         if z.shape[0] != self.ensemble_size and z.shape[0] == 1:
             z = z.expand(self.ensemble_size, *z.shape[1:])
         return z

@@ -7,14 +7,22 @@ Example:
 """
 
 from torchrl_cadm.training.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_cadm.training.config import DEFAULTS, PRESETS, paper_departures, resolve_config, validate_config
+from torchrl_cadm.training.config import (
+    DEFAULTS,
+    PRESETS,
+    paper_departures,
+    resolve_config,
+    structural_departures,
+    validate_config,
+)
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env, run_episodes
-from torchrl_cadm.training.fit import FitResult, fit_model
+from torchrl_cadm.training.fit import BATCH_UNITS, FitResult, fit_model
 from torchrl_cadm.training.loop import collect, train
 from torchrl_cadm.training.methods import MethodParts, MethodSpec, get_method, method_names, register_method
 from torchrl_cadm.training.report import format_table, summarize_run
 
 __all__ = [
+    "BATCH_UNITS",
     "DEFAULTS",
     "FitResult",
     "MethodParts",
@@ -33,6 +41,7 @@ __all__ = [
     "resolve_config",
     "run_episodes",
     "save_checkpoint",
+    "structural_departures",
     "summarize_run",
     "train",
     "validate_config",

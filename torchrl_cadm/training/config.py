@@ -8,8 +8,11 @@ and :func:`validate_config` checks every value, raising a :class:`ValueError` th
 
 Presets:
     - ``paper``: the paper's protocol exactly (20 iterations of 10 episodes, iteration 0 with random actions,
-      5 epochs per iteration, Adam 1e-3, batch 256, horizon 30, random shooting with 1000 candidates for the
-      classic tasks and CEM with 200 for MuJoCo, 10 evaluation episodes per corner after every iteration).
+      5 epochs per iteration, Adam 1e-3, horizon 30, random shooting with 1000 candidates for the
+      classic tasks and CEM with 200 for MuJoCo, 10 evaluation episodes per corner after every iteration),
+      with each method's model fitting as in its original code (``protocol.batch_unit``, ``batch_size``: 256
+      one-step samples for CaDM and Stacked DM, 32 for Vanilla DM / PE-TS, GrBAL's and ReBAL's
+      ``learning_to_adapt`` schedules; see :func:`structural_departures` for what no value can express).
     - ``cpu``: a scaled-down protocol that fits a 2-core CPU in minutes (smaller networks, fewer candidates,
       episodes and iterations, more epochs over the small data).
     - ``tiny``: seconds; for tests and smoke runs only.
@@ -52,7 +55,8 @@ DEFAULTS: dict[str, Any] = {
         "num_envs": None,  # collection envs stepped together
         "random_first_iteration": None,
         "epochs": None,
-        "batch_size": None,
+        "batch_size": None,  # units (batch_unit) per member per step
+        "batch_unit": None,  # segment | sample | window | episode (torchrl_cadm.training.fit.BATCH_UNITS)
         "lr": None,
         "valid_fraction": None,
         "eval_episodes_per_corner": None,
@@ -93,6 +97,7 @@ _PAPER = {
         "random_first_iteration": True,
         "epochs": 5,
         "batch_size": 256,
+        "batch_unit": "sample",  # the original's fit: one-step samples; GrBAL / ReBAL override it
         "lr": 1e-3,
         "valid_fraction": 0.1,
         "eval_episodes_per_corner": 10,
@@ -117,11 +122,12 @@ _SCALED = {
     "cpu": {
         "protocol": {
             "iterations": 6,
-            "episodes_per_iteration": 2,
-            "num_envs": 2,
+            "episodes_per_iteration": 4,
+            "num_envs": 4,
             "epochs": 40,
             "batch_size": 64,
-            "eval_episodes_per_corner": 2,
+            "batch_unit": "segment",
+            "eval_episodes_per_corner": 5,
         },
         "model": {"hidden": [64, 64, 64], "encoder_hidden": [64, 32]},
         "planner": {"candidates": 100, "horizon": 15, "elites": 20, "cem_iterations": 3, "particles_per_member": 1},
@@ -133,6 +139,7 @@ _SCALED = {
             "num_envs": 1,
             "epochs": 1,
             "batch_size": 16,
+            "batch_unit": "segment",
             "eval_episodes_per_corner": 1,
             "eval_regimes": ["train", "moderate"],
             "max_episode_steps": 20,
@@ -271,6 +278,14 @@ def validate_config(cfg: Mapping) -> None:
              f"protocol.num_envs ({p['num_envs']}) must not exceed protocol.episodes_per_iteration "
              f"({p['episodes_per_iteration']})")
     _require(float(p["lr"]) > 0, f"protocol.lr must be > 0, got {p['lr']!r}")
+    from torchrl_cadm.training.fit import BATCH_UNITS
+    from torchrl_cadm.training.methods import get_method
+
+    spec = get_method(cfg["method"])
+    _require(p["batch_unit"] in BATCH_UNITS, f"unknown protocol.batch_unit {p['batch_unit']!r}; valid batch units: "
+                                             f"{', '.join(BATCH_UNITS)}")
+    _require(p["batch_unit"] in spec.batch_units, f"protocol.batch_unit {p['batch_unit']!r} does not fit method "
+             f"{spec.name!r}; valid batch units for {spec.name}: {', '.join(spec.batch_units)}")
     _require(0.0 <= float(p["valid_fraction"]) < 1.0, f"protocol.valid_fraction must be in [0, 1), got "
              f"{p['valid_fraction']!r}")
     regimes = p["eval_regimes"]
@@ -314,9 +329,6 @@ def validate_config(cfg: Mapping) -> None:
                  f"none")
     if cfg["resume"] is not None:
         _require(os.path.isdir(str(cfg["resume"])), f"resume={cfg['resume']!r} is not a run directory")
-    from torchrl_cadm.training.methods import get_method
-
-    spec = get_method(cfg["method"])
     if spec.validate is not None:
         spec.validate(cfg)
 
@@ -358,6 +370,38 @@ def paper_departures(cfg: Mapping) -> list[str]:
             if _norm(value) != _norm(ref):
                 out.append(f"{group}.{key}={value} (paper: {'the task default' if ref is None else ref})")
     return out
+
+
+#: Differences of every method's model fitting from its original code that no config value expresses
+#: (``"<docs/fidelity.md id>: <what differs>"``); each method adds its own (``MethodSpec.fixed_departures``).
+COMMON_FIT_DEPARTURES = (
+    "data-1: held out: 10% of whole episodes, redrawn over the whole buffer at every fit (CaDM / PETS code: 10% of "
+    "rows / transitions, at most 5000, redrawn at every fit; learning_to_adapt: 10% of each new batch's paths, "
+    "kept across iterations)",
+    "data-2: no early stopping: every one of protocol.epochs runs (the originals stop when a rolling average of "
+    "the held-out loss rises; inert for CaDM, and learning_to_adapt also stops at the last epoch)",
+    "data-4: every stored step is a transition, the last step of each episode included (the originals pair "
+    "consecutive stored observations, so the last step of every path, for CartPole the failing one, is never a "
+    "target)",
+)
+
+
+def structural_departures(method: str) -> list[str]:
+    """What differs between ``preset=paper`` and ``method``'s original code that no config value can express.
+
+    :func:`paper_departures` lists a config's values that differ from the ``paper`` preset (``[]`` for the
+    preset itself); this lists the fixed, structural differences of the model fitting that remain even then
+    (shared ones, then the method's own :attr:`~torchrl_cadm.training.methods.MethodSpec.fixed_departures`),
+    each prefixed by its row id in ``docs/fidelity.md``. The other deliberate departures (envs, planners,
+    models) are rows of ``docs/fidelity.md`` too and hold for every preset.
+
+    Example:
+        >>> [d.split(":")[0] for d in structural_departures("cadm_vanilla")]
+        ['data-1', 'data-2', 'data-4', 'loss-1']
+    """
+    from torchrl_cadm.training.methods import get_method
+
+    return [*COMMON_FIT_DEPARTURES, *get_method(method).fixed_departures]
 
 
 def _norm(value):

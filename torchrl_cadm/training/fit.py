@@ -1,29 +1,60 @@
-"""``fit_model``: fit a dynamics loss on every segment of a replay buffer for a number of epochs.
+"""``fit_model``: fit a dynamics loss on the transitions of a replay buffer for a number of epochs.
 
 Procedure (the original's ``fit``, without its inert early stop):
 
 1. refit every normalizer on all stored data (``loss_module.fit_normalizers``);
 2. split the segment starts into train and held-out sets by whole episodes;
-3. for ensembles, draw one bootstrap resample of the train starts per member, once per call, and
-   shuffle each member's resample every epoch; batches are ``[E, batch_size, M]``;
-4. per epoch: one pass over the train segments (Adam steps on the sum of the ``loss_*`` entries), then
-   the held-out loss (forward + backward prediction terms, no regularizers) with every member on the
-   same held-out segments.
+3. cut both sides into the units a batch holds (``batch_unit``, below); for ensembles, draw one bootstrap
+   resample of the train units per member, once per call, and shuffle each member's resample every epoch
+   (batches ``[E, batch_size, *]``);
+4. per epoch: the train units in batches of ``batch_size`` (one Adam step per batch on the sum of the
+   ``loss_*`` entries), then the held-out loss (forward + backward prediction terms, no regularizers) over
+   every held-out unit, every member on the same ones.
+
+Batch units (``protocol.batch_unit`` in the recipes). ``N`` is the number of train frames, ``M`` the segment
+length, ``B`` the batch size:
+
+===========  ===================================================================  ================================
+unit         a batch holds ``B`` ...                                              optimizer steps per epoch
+===========  ===================================================================  ================================
+``segment``  segments ``[B, M]``; every train frame starts one (the ``cpu`` and   ``ceil(N / B)``
+             ``tiny`` presets)
+``sample``   one-step samples ``[B, 1]``: step ``t + j`` of the segment at ``t``  ``ceil(S / B)``, ``S`` samples
+             with the history (so the context) of ``t``; every valid ``j < M``
+             when the loss's ``sample_steps`` is ``"all"`` (CaDM, Stacked DM),
+             only ``j = 0`` (one sample per transition) when ``"first"``
+             (Vanilla DM, PE-TS): the original code's ``fit``
+``window``   segments ``[B, M]`` whose ``M`` steps and the ``M`` steps before     ``max(floor(N / (2 M B)), 1)``
+             them lie in the episode (GrBAL's ``2M`` windows: the history drives
+             the inner step), drawn uniformly with replacement at every step,
+             as ``learning_to_adapt``'s ``MetaMLPDynamicsModel.fit``
+``episode``  whole episodes ``[B, L]`` from their first step (``L`` the longest,  ``ceil(episodes / B)``
+             shorter ones masked at the tail; ``segment_length`` unused), as
+             ``learning_to_adapt``'s ``RNNDynamicsModel.fit`` (ReBAL)
+===========  ===================================================================  ================================
+
+The held-out side is cut the same way: every held-out segment, sample or episode; for ``window`` the disjoint
+``2M`` windows that tile each held-out episode (the number of windows ``learning_to_adapt`` evaluates, without
+its random draws). ``FitResult`` reports the unit, the number of train / held-out units and the optimizer steps
+per epoch.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_cadm.data.buffer import HISTORY_KEYS, gather_segments
+from torchrl_cadm.data.buffer import HISTORY_KEYS, gather_segments, history_inputs
 from torchrl_cadm.data.segments import DONE_KEY, TRAJ_KEY, SegmentIndex, bootstrap_starts, episode_ids
 
 PREDICTION_TERMS = ("loss_forward", "loss_backward")
+#: What a batch of :func:`fit_model` holds (see the module docstring).
+BATCH_UNITS = ("segment", "sample", "window", "episode")
 
 
 @dataclass
@@ -36,6 +67,12 @@ class FitResult:
         metrics: per-epoch means of every entry of the loss output, as ``"train/<name>"`` and
             ``"valid/<name>"`` (e.g. ``"valid/mse_forward"``, ``"train/loss_weight_decay"``).
         num_train_segments, num_valid_segments: sizes of the split.
+        num_train_episodes, num_valid_episodes: the split in whole episodes (at most
+            ``floor(valid_fraction * episodes)`` are held out).
+        batch_unit: what a batch held (one of :data:`BATCH_UNITS`).
+        num_train_units, num_valid_units: train / held-out units of ``batch_unit`` (segments, one-step
+            samples, full windows or episodes).
+        steps_per_epoch: optimizer steps per epoch.
     """
 
     train_loss: list[float] = field(default_factory=list)
@@ -43,6 +80,12 @@ class FitResult:
     metrics: dict[str, list[float]] = field(default_factory=dict)
     num_train_segments: int = 0
     num_valid_segments: int = 0
+    num_train_episodes: int = 0
+    num_valid_episodes: int = 0
+    batch_unit: str = "segment"
+    num_train_units: int = 0
+    num_valid_units: int = 0
+    steps_per_epoch: int = 0
 
     def _log(self, prefix: str, values: dict[str, float]) -> None:
         for name, value in values.items():
@@ -56,6 +99,12 @@ class FitResult:
             "metrics": self.metrics,
             "num_train_segments": self.num_train_segments,
             "num_valid_segments": self.num_valid_segments,
+            "num_train_episodes": self.num_train_episodes,
+            "num_valid_episodes": self.num_valid_episodes,
+            "batch_unit": self.batch_unit,
+            "num_train_units": self.num_train_units,
+            "num_valid_units": self.num_valid_units,
+            "steps_per_epoch": self.steps_per_epoch,
         }
 
 
@@ -109,15 +158,102 @@ def evaluate_segments(
         number of segments per batch.
     """
     keys = list(loss_module.in_keys) if keys is None else keys
+    return _evaluate_units(loss_module, lambda chunk: gather_segments(data, *index.segments(chunk), keys=keys), starts,
+                           batch_size)
+
+
+@torch.no_grad()
+def _evaluate_units(loss_module, gather: Callable, ids: torch.Tensor, batch_size: int = 1024) -> dict[str, float]:
+    """Mean loss entries over the units ``ids`` (gathered ``batch_size`` at a time), weighted by units per batch."""
     device = _device(loss_module)
     outs, weights = [], []
-    for chunk in starts.split(batch_size):
-        seg = gather_segments(data, *index.segments(chunk), keys=keys).to(device)
-        out = loss_module(seg)
+    for chunk in ids.split(batch_size):
+        out = loss_module(gather(chunk).to(device))
         out.set("prediction_loss", _prediction_loss(out))
         outs.append(out.detach())
         weights.append(chunk.numel())
     return _mean_entries(outs, weights)
+
+
+@dataclass
+class _Units:
+    """The train and held-out units of a batch unit, and how a batch of them is gathered."""
+
+    train: torch.Tensor  # [n] unit ids
+    valid: torch.Tensor  # [v] unit ids
+    gather: Callable[[torch.Tensor], TensorDictBase]  # ids [*S] -> a tensordict [*S, steps]
+    steps_per_epoch: Callable[[int], int] | None = None  # random draws: steps from the batch size; None: one pass
+
+
+def _episode_positions(index: SegmentIndex) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per storage index: the position inside its episode and the episode's length."""
+    n = index.num_segments
+    order = index.order
+    ep_sorted = index.episode[order]
+    new = torch.ones(n, dtype=torch.bool)
+    if n > 1:
+        new[1:] = ep_sorted[1:] != ep_sorted[:-1]
+    arange = torch.arange(n)
+    first = torch.cummax(torch.where(new, arange, torch.zeros_like(arange)), 0).values
+    number = new.long().cumsum(0) - 1
+    position, length = torch.empty(n, dtype=torch.long), torch.empty(n, dtype=torch.long)
+    position[order] = arange - first
+    length[order] = torch.bincount(number)[number]
+    return position, length
+
+
+def _units(batch_unit: str, loss_module, data, index: SegmentIndex, train_starts, valid_starts, keys) -> _Units:
+    """Cut the train and held-out segment starts into the units of ``batch_unit``."""
+
+    def segments(starts):
+        return gather_segments(data, *index.segments(starts), keys=keys)
+
+    if batch_unit == "segment":
+        return _Units(train_starts, valid_starts, segments)
+    if batch_unit == "sample":
+        which = getattr(loss_module, "sample_steps", None)
+        if which not in ("first", "all"):
+            raise ValueError(f"batch_unit='sample' needs a loss whose segment steps are separate one-step samples "
+                             f"(sample_steps 'first' or 'all'); {type(loss_module).__name__} has sample_steps="
+                             f"{which!r} (e.g. CaDMLoss(mode='multi_step')): use batch_unit='segment'")
+        starts = torch.cat([train_starts, valid_starts])
+        step_index, valid = index.segments(starts)  # [n, M]
+        if which == "first":
+            step_index, valid = step_index[:, :1], valid[:, :1]
+        start_of = starts.unsqueeze(-1).expand_as(step_index)[valid]
+        step_of = step_index[valid]
+        in_train = (torch.arange(starts.numel()) < train_starts.numel()).unsqueeze(-1).expand_as(valid)[valid]
+        ids = torch.arange(step_of.numel())
+
+        def samples(s):
+            one = torch.ones(*s.shape, 1, dtype=torch.bool)
+            return gather_segments(data, step_of[s].unsqueeze(-1), one, keys=keys, history_index=start_of[s])
+
+        return _Units(ids[in_train], ids[~in_train], samples)
+    position, length = _episode_positions(index)
+    if batch_unit == "window":
+        m = index.segment_length
+
+        def full(starts):
+            return starts[(position[starts] >= m) & (position[starts] + m <= length[starts])]
+
+        train = full(train_starts)
+        if train.numel() == 0:
+            raise ValueError(f"batch_unit='window' needs train episodes of at least 2 M = {2 * m} steps (a window is "
+                             f"the M steps of a segment and the M before it); the longest has "
+                             f"{int(length[train_starts].max()) if train_starts.numel() else 0}")
+        frames = train_starts.numel()
+        held = full(valid_starts)
+        held = held[(position[held] - m) % (2 * m) == 0]  # disjoint windows tiling each held-out episode
+        return _Units(train, held, segments, steps_per_epoch=lambda b: max(frames // (2 * m * b), 1))
+    if batch_unit == "episode":
+        whole = SegmentIndex(index.episode, int(length.max()))
+
+        def episodes(starts):
+            return gather_segments(data, *whole.segments(starts), keys=keys)
+
+        return _Units(train_starts[position[train_starts] == 0], valid_starts[position[valid_starts] == 0], episodes)
+    raise ValueError(f"unknown batch_unit {batch_unit!r}; valid batch units: {', '.join(BATCH_UNITS)}")
 
 
 def _device(module) -> torch.device:
@@ -135,43 +271,51 @@ def fit_model(
     lr: float = 1e-3,
     valid_fraction: float = 0.1,
     segment_length: int | None = None,
+    batch_unit: str = "segment",
     refit_normalizers: bool = True,
     seed: int | None = None,
     traj_key: NestedKey = TRAJ_KEY,
     done_key: NestedKey = DONE_KEY,
     progress: bool = False,
 ) -> FitResult:
-    """Fit ``loss_module`` on all segments stored in ``buffer``.
+    """Fit ``loss_module`` on the transitions stored in ``buffer``.
 
     Args:
         loss_module: a :class:`~torchrl_cadm.objectives.CaDMLoss` (``fit_normalizers``, ``in_keys``,
-            ``ensemble_size``; its output's ``loss_*`` entries are summed and minimized).
+            ``ensemble_size``, ``sample_steps``; its output's ``loss_*`` entries are summed and minimized), or
+            any loss module with that interface (GrBAL's, ReBAL's).
         buffer: a TorchRL replay buffer of transitions (all of ``buffer[:]`` is used) or a flat tensordict.
 
     Keyword Args:
-        epochs: passes over the train segments.
-        batch_size: segments per member per step (256 in the paper).
+        epochs: passes over the train units (for ``batch_unit="window"``: rounds of ``N / (2 M B)`` random
+            batches).
+        batch_size: units (``batch_unit``) per member per step: 256 samples for CaDM and 32 for Vanilla DM /
+            PE-TS in the original code, 10 windows (GrBAL) or 10 episodes (ReBAL) in ``learning_to_adapt``.
         optimizer: an optimizer over ``loss_module.parameters()``; pass the same one to every call to keep
             its state across iterations (default: a fresh ``Adam(lr)``).
         lr: learning rate of the default optimizer.
         valid_fraction: fraction of *episodes* held out (segments of one episode share transitions, so
             the split is by episode); 0 disables validation.
         segment_length: ``M`` (default: ``buffer.sampler.segment_length`` if the buffer has one, else 10).
+        batch_unit: what a batch holds, one of :data:`BATCH_UNITS`: ``"segment"`` (default), ``"sample"``,
+            ``"window"``, ``"episode"`` (see the module docstring).
         refit_normalizers: refit every normalizer on all data first.
         seed: seed of the split, bootstrap and shuffling (default: torch's global generator).
         traj_key, done_key: how episodes are found (see :func:`~torchrl_cadm.data.episode_ids`).
         progress: show a tqdm bar over epochs.
 
     Returns:
-        a :class:`FitResult` with per-epoch train and held-out losses.
+        a :class:`FitResult` with per-epoch train and held-out losses and the steps per epoch.
 
     Example:
         >>> # loss = CaDMLoss(fwd, enc, bwd); rb = make_replay_buffer(10**6); rb.extend(rollouts)
-        >>> # result = fit_model(loss, rb, epochs=5)
-        >>> # result.train_loss, result.valid_loss, result.metrics["valid/mse_forward"]
+        >>> # result = fit_model(loss, rb, epochs=5, batch_unit="sample")   # the original's 256-sample batches
+        >>> # result.train_loss, result.valid_loss, result.steps_per_epoch, result.metrics["valid/mse_forward"]
     """
     if epochs < 0 or batch_size < 1:
         raise ValueError(f"need epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}")
+    if batch_unit not in BATCH_UNITS:
+        raise ValueError(f"unknown batch_unit {batch_unit!r}; valid batch units: {', '.join(BATCH_UNITS)}")
     if segment_length is None:
         segment_length = getattr(getattr(buffer, "sampler", None), "segment_length", 10)
     generator = None if seed is None else torch.Generator().manual_seed(seed)
@@ -180,40 +324,53 @@ def fit_model(
         loss_module.fit_normalizers(data)
     index = SegmentIndex(episode_ids(data, traj_key, done_key), segment_length)
     train_starts, valid_starts = index.split_by_episode(valid_fraction, generator)
+    keys = list(loss_module.in_keys)
+    units = _units(batch_unit, loss_module, data, index, train_starts, valid_starts, keys)
     ensemble_size = int(getattr(loss_module, "ensemble_size", 1))
-    boot = bootstrap_starts(train_starts, ensemble_size, generator)  # [E or 1, N]
+    if units.steps_per_epoch is None:  # one pass over (a per-member bootstrap of) the train units
+        boot = bootstrap_starts(units.train, ensemble_size, generator)  # [E or 1, n]
+        n_batches = math.ceil(boot.shape[1] / batch_size)
+    else:  # random draws with replacement
+        n_batches = units.steps_per_epoch(batch_size)
     if optimizer is None:
         optimizer = torch.optim.Adam(loss_module.parameters(), lr=lr)
-    keys = list(loss_module.in_keys)
     device = _device(loss_module)
-    result = FitResult(num_train_segments=train_starts.numel(), num_valid_segments=valid_starts.numel())
-    n_batches = math.ceil(boot.shape[1] / batch_size)
+    result = FitResult(num_train_segments=train_starts.numel(), num_valid_segments=valid_starts.numel(),
+                       num_train_episodes=int(torch.unique(index.episode_number(train_starts)).numel()),
+                       num_valid_episodes=int(torch.unique(index.episode_number(valid_starts)).numel()),
+                       batch_unit=batch_unit, num_train_units=units.train.numel(),
+                       num_valid_units=units.valid.numel(), steps_per_epoch=n_batches)
     epoch_iter = range(epochs)
     if progress:
         from tqdm.auto import tqdm
 
         epoch_iter = tqdm(epoch_iter, desc="fit", unit="epoch")
     for _ in epoch_iter:
-        order = torch.argsort(torch.rand(boot.shape, generator=generator), dim=1)
-        shuffled = torch.gather(boot, 1, order)
+        if units.steps_per_epoch is None:
+            order = torch.argsort(torch.rand(boot.shape, generator=generator), dim=1)
+            shuffled = torch.gather(boot, 1, order)
+            batches = (shuffled[:, b * batch_size : (b + 1) * batch_size] for b in range(n_batches))
+        else:
+            n = units.train.numel()
+            batches = (units.train[torch.randint(0, n, (ensemble_size, batch_size), generator=generator)]
+                       for _ in range(n_batches))
         outs, weights = [], []
         loss_module.train()
-        for b in range(n_batches):
-            starts = shuffled[:, b * batch_size : (b + 1) * batch_size]
-            seg = gather_segments(data, *index.segments(starts if ensemble_size > 1 else starts[0]), keys=keys)
-            out = loss_module(seg.to(device))
+        for ids in batches:
+            batch = units.gather(ids if ensemble_size > 1 else ids[0])
+            out = loss_module(batch.to(device))
             optimizer.zero_grad(set_to_none=True)
             _total_loss(out).backward()
             optimizer.step()
             out.set("prediction_loss", _prediction_loss(out))
             outs.append(out.detach())
-            weights.append(starts.shape[1])
+            weights.append(ids.shape[1])
         train = _mean_entries(outs, weights)
         result.train_loss.append(train["prediction_loss"])
         result._log("train", train)
-        if valid_starts.numel():
+        if units.valid.numel():
             loss_module.eval()
-            valid = evaluate_segments(loss_module, data, index, valid_starts, keys=keys)
+            valid = _evaluate_units(loss_module, units.gather, units.valid)
             loss_module.train()
             result.valid_loss.append(valid["prediction_loss"])
             result._log("valid", valid)
@@ -233,7 +390,7 @@ def one_step_prediction_error(
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
     next_observation_key: NestedKey = ("next", "observation"),
-    history_keys: tuple[NestedKey, NestedKey] = HISTORY_KEYS[:2],
+    history_keys: tuple[NestedKey, ...] = HISTORY_KEYS,
     batch_size: int = 4096,
     member: int | None = None,
     reduction: str = "mean",
@@ -268,8 +425,8 @@ def one_step_prediction_error(
         action = chunk.get(action_key).to(obs.dtype)
         context = None
         if context_encoder is not None:
-            delta, hist_action = (chunk.get(k) for k in history_keys)
-            context = context_encoder.encode(delta, hist_action.to(delta.dtype))
+            delta, hist_action, mask = history_inputs(chunk, history_keys)
+            context = context_encoder.encode(delta, hist_action, mask=mask)
         pred = forward_model.predict(obs.unsqueeze(0), action.unsqueeze(0), context, sample=False)
         pred = pred.mean(0) if member is None else pred[member]
         sq = (pred - next_obs).pow(2)

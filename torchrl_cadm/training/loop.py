@@ -34,7 +34,7 @@ import torch
 
 from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
-from torchrl_cadm.training.config import episode_length, paper_departures, resolve_config
+from torchrl_cadm.training.config import episode_length, paper_departures, resolve_config, structural_departures
 from torchrl_cadm.training.report import format_table, summarize_run
 
 TRAJ_KEY = ("collector", "traj_ids")
@@ -87,31 +87,66 @@ def log_scalars(logger, values: Mapping[str, float], step: int) -> None:
             logger.log_scalar(name, float(value), step=step)
 
 
-def collect(env, policy, num_episodes: int, seed: int, exclude_keys: Sequence = ()) -> tuple:
-    """``num_episodes`` complete episodes from ``env`` with a TorchRL ``Collector`` (``policy=None``: random).
+def episodes_per_env(num_episodes: int, num_envs: int) -> list[int]:
+    """How many episodes each of ``num_envs`` envs contributes to ``num_episodes`` (the first envs take the rest)."""
+    if num_episodes < 1 or num_envs < 1:
+        raise ValueError(f"need num_episodes >= 1 and num_envs >= 1, got {num_episodes}, {num_envs}")
+    base, extra = divmod(num_episodes, num_envs)
+    return [base + (i < extra) for i in range(num_envs)]
 
-    ``exclude_keys`` are dropped from the returned steps (besides the next step's history and physics).
+
+def collect(env, policy, num_episodes: int, seed: int, exclude_keys: Sequence = (),
+            max_steps: int | None = None) -> tuple:
+    """``num_episodes`` complete episodes from the ``[num_envs]`` batched ``env`` with a TorchRL ``Collector``
+    (``policy=None``: random actions).
+
+    Env ``i`` contributes its own first ``episodes_per_env(num_episodes, num_envs)[i]`` episodes, each kept to
+    its end; steps an env takes past its quota are dropped. Which episodes are kept does not depend on how long
+    they or other envs' episodes last, so ``returns`` is an unbiased sample of the policy's episode returns (a
+    collector's ``trajs_per_batch`` keeps the first episodes to *finish*, which over-samples short ones).
+
+    Args:
+        env: a batched env whose episodes end (``("next", "done")``) within ``max_steps``.
+        policy: the collection policy, or ``None`` for random actions.
+        num_episodes: episodes in all.
+        seed: the env seed (every call starts fresh episodes).
+        exclude_keys: dropped from the returned steps (besides the next step's history and physics).
+        max_steps: the longest episode (default: the env's ``StepCounter`` / ``FusedTaskEnv`` limit); it sets the
+            collector's polling granularity only.
 
     Returns:
-        ``(data, returns)``: the flat ``[frames]`` tensordict of steps and the ``[num_episodes]`` returns.
+        ``(data, returns)``: the flat ``[frames]`` tensordict of steps (env by env, in time order) and the
+        ``[num_episodes]`` returns in the same order.
     """
     from torchrl.collectors import Collector
 
+    num_envs = env.batch_size.numel()
+    if env.batch_dims != 1:
+        raise ValueError(f"collect needs a [num_envs] batched env, got batch size {tuple(env.batch_size)}")
+    quota = torch.tensor(episodes_per_env(num_episodes, num_envs))
     env.set_seed(seed)
-    # a new collector resets the env: every call starts fresh episodes; frames_per_batch is only the
-    # polling granularity of trajs_per_batch (do not set reset_at_each_iter: it resets every poll)
-    chunk = env.batch_size.numel() * min(50, _episode_length(env))
-    collector = Collector(env, policy, frames_per_batch=chunk, total_frames=-1, trajs_per_batch=num_episodes,
-                          traj_format="cat")
+    chunk = min(50, int(max_steps) if max_steps is not None else _episode_length(env))
+    # a new collector resets the env: every call starts fresh episodes; do not set reset_at_each_iter
+    collector = Collector(env, policy, frames_per_batch=num_envs * chunk, total_frames=-1)
+    batches, finished = [], torch.zeros(num_envs, dtype=torch.long)
     try:
-        data = next(iter(collector))
+        for batch in collector:  # [num_envs, chunk]
+            batches.append(batch.exclude(*_DROP_KEYS, *exclude_keys))
+            finished += batch.get(("next", "done")).reshape(num_envs, -1).sum(-1)
+            if bool((finished >= quota).all()):
+                break
     finally:
         collector.shutdown(close_env=False)
+    data = torch.cat(batches, dim=1)  # [num_envs, T]
+    done = data.get(("next", "done")).reshape(num_envs, -1).long()
+    # keep step t of env i while fewer than quota[i] of its episodes ended before t
+    ended_before = done.cumsum(-1) - done
+    keep = ended_before < quota.unsqueeze(-1)
+    data = data[keep]  # flat, env by env, time order within each env
     ids = data.get(TRAJ_KEY).reshape(-1)
     reward = data.get(("next", "reward")).reshape(-1).double()
-    uniq, inv = torch.unique(ids, return_inverse=True)
+    uniq, inv = torch.unique_consecutive(ids, return_inverse=True)
     returns = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, reward)
-    data = data.exclude(*_DROP_KEYS, *exclude_keys)
     # one dtype across iterations: random one-hot actions come as int64, the planner's as float
     data.set("action", data.get("action").float())
     return data, returns
@@ -274,7 +309,8 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         meta["session_wall_time_s"] = round(time.time() - start, 3)
         return {"metadata": meta, "status": status, "method": cfg["method"], "method_label": spec.label,
                 "task": cfg["task"], "seed": cfg["seed"], "preset": cfg["preset"],
-                "paper_protocol": not departures, "protocol_departures": departures, "config": cfg,
+                "paper_protocol": not departures, "protocol_departures": departures,
+                "structural_departures": structural_departures(cfg["method"]), "config": cfg,
                 "iterations": history, "summary": summarize_run(history)}
 
     try:
@@ -293,7 +329,8 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             t1 = time.time()
             bar.phase("fit")
             fit = fit_model(parts.loss, buffer, epochs=p["epochs"], batch_size=p["batch_size"], optimizer=optimizer,
-                            valid_fraction=float(p["valid_fraction"]), segment_length=m["future_length"])
+                            valid_fraction=float(p["valid_fraction"]), segment_length=m["future_length"],
+                            batch_unit=p["batch_unit"])
             t2 = time.time()
             evaluation = None
             if eval_env is not None and (it % p["eval_every"] == 0 or it == p["iterations"] - 1):

@@ -66,6 +66,11 @@ class MethodSpec:
         config_defaults: per-preset config overrides of this method (``{preset: {group: {key: value}}}``).
         validate: ``None`` or ``validate(cfg)``, called on the resolved config before any work; raises a
             :class:`ValueError` naming the bad value (e.g. an unknown ``options`` key).
+        batch_units: the ``protocol.batch_unit`` values its loss supports (see
+            :data:`torchrl_cadm.training.fit.BATCH_UNITS`).
+        fixed_departures: the method's own differences from its original code that no config value can
+            express (``"<docs/fidelity.md id>: <what differs>"``), returned by
+            :func:`~torchrl_cadm.training.config.structural_departures` after the shared ones.
     """
 
     name: str
@@ -77,6 +82,8 @@ class MethodSpec:
     backward: bool = False
     config_defaults: Mapping = field(default_factory=dict)
     validate: Callable[[Mapping], None] | None = None
+    batch_units: tuple[str, ...] = ("segment", "sample")
+    fixed_departures: tuple[str, ...] = ()
 
 
 _METHODS: dict[str, MethodSpec] = {}
@@ -160,6 +167,8 @@ def build_context_model(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
     hidden = tuple(m["hidden"])
     world = CaDMWorldModel(task, context_dim=ctx_dim, ensemble_size=ens, probabilistic=m["probabilistic"],
                            hidden=hidden)
+    if encoder is not None:  # one set of action statistics for the model and its encoder (fidelity mod-3)
+        encoder.share_action_normalizer(world.action_normalizer)
     modules: dict[str, nn.Module] = {"world_model": world}
     backward = None
     if spec.backward:
@@ -183,13 +192,26 @@ def build_context_model(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
                        policy=make_policy(encoder, planner))
 
 
+# The original code's model fitting (younggyoseo/CaDM): run_pets.py fits Vanilla DM / PE-TS on one sample per
+# transition in batches of 32; run_cadm_pets.py fits CaDM on the M one-step samples of every (history, future) row
+# in batches of 256 samples (the shared ``paper`` preset: batch_unit "sample", batch_size 256).
+_BASELINE_PAPER = {"paper": {"protocol": {"batch_size": 32}}}
+_ROW_ZERO = ("loss-1: the first step of every episode (empty history) is trained on; the original's row builder "
+             "masked row 0 of every path (the `-0 == 0` bug)")
+_STACKED = ("mod-5: Stacked DM is not in the released code (only an unused `use_stacking` flag of CaDM's graph "
+            "builder), so its fitting is assumed to be CaDM's `fit`: 256 one-step samples, the M steps of each row "
+            "with that row's stacked history")
+
 for _spec in (
-    MethodSpec("vanilla_dm", "Vanilla DM", build_context_model),
-    MethodSpec("stacked_dm", "Stacked DM", build_context_model, encoder="stacked"),
-    MethodSpec("pets", "PE-TS", build_context_model, ensemble_size=5, probabilistic=True),
-    MethodSpec("cadm_vanilla", "Vanilla + CaDM", build_context_model, encoder="context", backward=True),
+    MethodSpec("vanilla_dm", "Vanilla DM", build_context_model, config_defaults=_BASELINE_PAPER),
+    MethodSpec("stacked_dm", "Stacked DM", build_context_model, encoder="stacked",
+               fixed_departures=(_STACKED, _ROW_ZERO)),
+    MethodSpec("pets", "PE-TS", build_context_model, ensemble_size=5, probabilistic=True,
+               config_defaults=_BASELINE_PAPER),
+    MethodSpec("cadm_vanilla", "Vanilla + CaDM", build_context_model, encoder="context", backward=True,
+               fixed_departures=(_ROW_ZERO,)),
     MethodSpec("cadm_pets", "PE-TS + CaDM", build_context_model, ensemble_size=5, probabilistic=True,
-               encoder="context", backward=True),
+               encoder="context", backward=True, fixed_departures=(_ROW_ZERO,)),
 ):
     register_method(_spec)
 

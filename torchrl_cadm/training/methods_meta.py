@@ -7,13 +7,17 @@ the planner change:
 - ``grbal``: :class:`~torchrl_cadm.modules.grbal.GrBALDynamics` meta-trained with
   :class:`~torchrl_cadm.objectives.grbal_loss.GrBALLoss` on ``[B, M]`` segments (the inner step on the
   ``M`` transitions before each segment, rebuilt from its stored history, so ``model.history_length >=
-  model.future_length = M``, the adaptation batch). Policy: ``TensorDictSequential(GrBALHistoryPacker,
-  planner)``; the planner adapts each env's weights from its last ``M`` real transitions every step.
+  model.future_length = M``, the adaptation batch). ``preset=paper`` fits as ``learning_to_adapt``:
+  ``protocol.batch_unit="window"`` (10 random ``2M`` windows per meta-step, ``N / (2M * 10)`` meta-steps per
+  epoch, 100 epochs). Policy: ``TensorDictSequential(GrBALHistoryPacker, planner)``; the planner adapts each
+  env's weights from its last ``M`` real transitions every step.
 - ``rebal``: :class:`~torchrl_cadm.modules.rebal.ReBALDynamics` (an LSTM) trained with
-  :class:`~torchrl_cadm.objectives.rebal_loss.ReBALLoss` on ``[B, T]`` segments (``T =
-  model.future_length``; segments start anywhere in an episode, from a zero state, and the first
-  ``options.burn_in`` steps only warm the state up). Policy: ``TensorDictSequential(ReBALStateTracker,
-  planner)``; every env gets the tracker's recurrent-state primer.
+  :class:`~torchrl_cadm.objectives.rebal_loss.ReBALLoss`: with ``protocol.batch_unit="episode"``
+  (``preset=paper``, as ``learning_to_adapt``) on batches of 10 whole episodes from a zero state, one update
+  per batch, 50 epochs; with ``"segment"`` (``cpu``, ``tiny``) on ``[B, T]`` segments (``T =
+  model.future_length``) that start anywhere in an episode, from a zero state, the first ``options.burn_in``
+  steps only warming the state up. Policy: ``TensorDictSequential(ReBALStateTracker, planner)``; every env
+  gets the tracker's recurrent-state primer.
 
 Method-specific settings live in the ``options`` group (``python recipes/grbal.py options.inner_lr=0.01``);
 :data:`GRBAL_OPTIONS` / :data:`REBAL_OPTIONS` list them with their checks, and the presets' values are in
@@ -39,7 +43,8 @@ from tensordict.nn import TensorDictSequential
 
 from torchrl_cadm.training.methods import MethodParts, MethodSpec, build_planner, register_method
 
-__all__ = ["GRBAL_DEFAULTS", "GRBAL_OPTIONS", "REBAL_DEFAULTS", "REBAL_OPTIONS", "build_grbal", "build_rebal"]
+__all__ = ["GRBAL_DEFAULTS", "GRBAL_DEPARTURES", "GRBAL_OPTIONS", "REBAL_DEFAULTS", "REBAL_DEPARTURES", "REBAL_OPTIONS",
+           "build_grbal", "build_rebal"]
 
 
 def _int_at_least(minimum: int) -> Callable[[str, object], None]:
@@ -87,17 +92,21 @@ _REFERENCE_PLANNER = {"type": "rs", "candidates": 500, "horizon": 10}  # learnin
 
 #: Per-preset config values of ``grbal`` (over the shared presets). ``M = K = 16`` in every preset but ``tiny``.
 GRBAL_DEFAULTS = {
-    "paper": {"options": _GRBAL_PAPER, "protocol": {"batch_size": 10},  # meta-batch 10
+    # meta-batch 10 of random 2M windows, N / (2M * 10) meta-steps per epoch, up to 100 epochs (run_grbal.py)
+    "paper": {"options": _GRBAL_PAPER, "protocol": {"batch_size": 10, "batch_unit": "window", "epochs": 100},
               "model": {"hidden": [512, 512, 512], "history_length": 16, "future_length": 16},
               "planner": _REFERENCE_PLANNER},
     # inner lr 1e-3 barely moves a 3x64 model's predictions on Pendulum; 0.03 adapts visibly (docs/recipes.md)
     "cpu": {"options": {**_GRBAL_PAPER, "inner_lr": 0.03}, "model": {"history_length": 16, "future_length": 16}},
     "tiny": {"options": {**_GRBAL_PAPER, "inner_lr": 0.03}},
 }
-#: Per-preset config values of ``rebal``. ``model.future_length`` is the training segment length ``T``.
+#: Per-preset config values of ``rebal``. ``model.future_length`` is the training segment length ``T`` of
+#: ``batch_unit="segment"`` (unused by ``"episode"``: whole episodes).
 REBAL_DEFAULTS = {
-    "paper": {"options": {"hidden_size": 256, "bptt_length": 100, "burn_in": 20},
-              "protocol": {"batch_size": 10, "lr": 0.01}, "model": {"future_length": 100},
+    # 10 whole paths per update from a zero state, every step in the loss, up to 50 epochs (run_rebal.py)
+    "paper": {"options": {"hidden_size": 256, "bptt_length": 100, "burn_in": 0},
+              "protocol": {"batch_size": 10, "lr": 0.01, "batch_unit": "episode", "epochs": 50},
+              "model": {"future_length": 100},
               "planner": _REFERENCE_PLANNER},
     # the paper's lr 0.01 (1e-3 fits the LSTM far slower than the MLPs of the other methods in 40 epochs)
     "cpu": {"options": {"hidden_size": 64, "bptt_length": 100, "burn_in": 10}, "protocol": {"lr": 0.01},
@@ -125,15 +134,25 @@ def validate_grbal(cfg: Mapping) -> None:
     if m["history_length"] < m["future_length"]:
         raise ValueError(f"grbal adapts on the M = model.future_length ({m['future_length']}) transitions rebuilt "
                          f"from the env history: model.history_length ({m['history_length']}) must be >= it")
+    from torchrl_cadm.training.config import episode_length
+
+    if cfg["protocol"]["batch_unit"] == "window" and episode_length(cfg) < 2 * m["future_length"]:
+        raise ValueError(f"protocol.batch_unit 'window' draws 2M = {2 * m['future_length']}-step windows; the "
+                         f"episodes of {cfg['task']} have {episode_length(cfg)} steps (use batch_unit 'segment')")
 
 
 def validate_rebal(cfg: Mapping) -> None:
-    """Check ``rebal``'s options (``burn_in`` shorter than the training segment)."""
+    """Check ``rebal``'s options (``burn_in`` shorter than the training segment or episode)."""
+    from torchrl_cadm.training.config import episode_length
+
     _check_options(cfg, REBAL_OPTIONS)
-    burn_in, length = cfg["options"]["burn_in"], cfg["model"]["future_length"]
+    burn_in = cfg["options"]["burn_in"]
+    if cfg["protocol"]["batch_unit"] == "episode":
+        length, what = episode_length(cfg), f"episode ({cfg['task']}: {episode_length(cfg)} steps)"
+    else:
+        length, what = cfg["model"]["future_length"], f"segment model.future_length ({cfg['model']['future_length']})"
     if burn_in >= length:
-        raise ValueError(f"options.burn_in ({burn_in}) must be smaller than the training segment "
-                         f"model.future_length ({length})")
+        raise ValueError(f"options.burn_in ({burn_in}) must be smaller than the training {what}")
 
 
 def _finish(modules: dict, loss, world_model, front, cfg: Mapping, task, **extra) -> MethodParts:
@@ -189,5 +208,27 @@ def build_rebal(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
                    env_transforms=lambda: [tracker.make_tensordict_primer()], exclude_keys=exclude)
 
 
-register_method(MethodSpec("grbal", "GrBAL", build_grbal, config_defaults=GRBAL_DEFAULTS, validate=validate_grbal))
-register_method(MethodSpec("rebal", "ReBAL", build_rebal, config_defaults=REBAL_DEFAULTS, validate=validate_rebal))
+#: What no config value of ``grbal`` expresses (see ``docs/fidelity.md``).
+GRBAL_DEPARTURES = (
+    "grbal-2: the inner step's M transitions are rebuilt from the history stored with the window's middle step "
+    "(s_{t-j} = s_t minus the summed deltas), not read from the stored path: equal up to float rounding",
+    "grbal-4: normalizers refit on all stored data at every fit (learning_to_adapt: on the newest batch only, "
+    "older data kept normalized with the statistics of its own iteration)",
+    "data-5: windows drawn uniformly over the full 2M windows of all train episodes, an episode's last transition "
+    "included (learning_to_adapt: a random path, then an offset that never reaches the path's last transition; "
+    "the same distribution for equal-length paths); the held-out loss averages the disjoint windows tiling each "
+    "held-out episode (learning_to_adapt: N_valid / (2M * 10) random batches of 10 windows)",
+)
+#: What no config value of ``rebal`` expresses.
+REBAL_DEPARTURES = (
+    "rebal-4: normalizers refit on all stored data at every fit (learning_to_adapt: on the newest batch only)",
+    "data-6: train paths reshuffled into new batches of 10 every epoch (learning_to_adapt's tf.data "
+    "`batch(10).shuffle()` keeps the same groups of 10 consecutive paths and shuffles their order); episodes "
+    "shorter than the longest are masked at the tail and the loss is the mean over every valid step of the batch "
+    "(learning_to_adapt: the mean of per-chunk means, the same when all paths are as long, a multiple of 100 steps)",
+)
+
+register_method(MethodSpec("grbal", "GrBAL", build_grbal, config_defaults=GRBAL_DEFAULTS, validate=validate_grbal,
+                           batch_units=("segment", "window"), fixed_departures=GRBAL_DEPARTURES))
+register_method(MethodSpec("rebal", "ReBAL", build_rebal, config_defaults=REBAL_DEFAULTS, validate=validate_rebal,
+                           batch_units=("segment", "episode"), fixed_departures=REBAL_DEPARTURES))

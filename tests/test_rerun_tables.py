@@ -1,0 +1,48 @@
+"""The rerun driver's scheduling: dependencies first, a few at a time, finished runs skipped, failures reported."""
+
+import importlib.util
+import json
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("rerun_tables", ROOT / "benchmarks" / "rerun_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _writer(run_dir, fail=False):
+    """A command that records when it ran and writes a complete results.json (or exits 1)."""
+    code = (f"import json, os, time; os.makedirs({str(run_dir)!r}, exist_ok=True); t = time.time(); time.sleep(0.3); "
+            f"json.dump({{'status': 'complete', 'start': t, 'end': time.time()}}, "
+            f"open(os.path.join({str(run_dir)!r}, 'results.json'), 'w'))")
+    return [sys.executable, "-c", "raise SystemExit(1)" if fail else code]
+
+
+def test_jobs_run_dependencies_first_two_at_a_time_and_skip_finished_ones(tmp_path):
+    rt = _load()
+    jobs = [rt.Job(n, str(tmp_path / n), _writer(tmp_path / n), m, after)
+            for n, m, after in (("ppo_cadm-s0", "ppo_cadm", ("enc-s0",)), ("enc-s0", "cadm_vanilla", ()),
+                                ("a", "pets", ()), ("b", "vanilla_dm", ()))]
+    done_before = tmp_path / "b"
+    done_before.mkdir()
+    (done_before / "results.json").write_text(json.dumps({"status": "complete", "start": 0, "end": 0}))
+    assert rt.run_all(jobs, workers=2) == []
+    times = {n: json.loads((tmp_path / n / "results.json").read_text()) for n in ("ppo_cadm-s0", "enc-s0", "a")}
+    assert times["ppo_cadm-s0"]["start"] >= times["enc-s0"]["end"]
+    assert times["a"]["start"] < times["enc-s0"]["end"]  # two side by side
+    assert json.loads((done_before / "results.json").read_text())["start"] == 0  # not rerun
+
+
+def test_a_failed_job_blocks_what_needs_it(tmp_path):
+    rt = _load()
+    jobs = [rt.Job("enc", str(tmp_path / "enc"), _writer(tmp_path / "enc", fail=True), "cadm_vanilla"),
+            rt.Job("ppo_cadm", str(tmp_path / "p"), _writer(tmp_path / "p"), "ppo_cadm", ("enc",))]
+    assert sorted(rt.run_all(jobs, workers=2)) == ["enc", "ppo_cadm"]
+    assert not os.path.exists(tmp_path / "p" / "results.json")

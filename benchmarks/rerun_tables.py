@@ -40,8 +40,10 @@ _COST = {"ppo_ep": 9, "ppo_pc": 8, "stacked_ppo": 7, "ppo": 6, "ppo_cadm": 6, "c
 
 
 class Job:
-    def __init__(self, name: str, run_dir: str, cmd: list[str], method: str, after: tuple[str, ...] = ()):
+    def __init__(self, name: str, run_dir: str, cmd: list[str], method: str, after: tuple[str, ...] = (),
+                 group: int = 0):
         self.name, self.run_dir, self.cmd, self.method, self.after = name, run_dir, cmd, method, after
+        self.group = group  # jobs of a lower group start first (Table 1 before Table 2)
         self.proc: subprocess.Popen | None = None
         self.log = None
         self.start = 0.0
@@ -93,7 +95,7 @@ def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str) -> 
                     encoder_run = f"cadm_vanilla-{task}-{preset}-s{seed}"
                     cmd.append(f"context.cadm_run_dir={os.path.join(root, 'table1', encoder_run)}")
                     after = (encoder_run,)
-                jobs.append(Job(name, run_dir, cmd, method, after))
+                jobs.append(Job(name, run_dir, cmd, method, after, group=1))
     return jobs
 
 
@@ -108,9 +110,10 @@ def run_all(jobs: list[Job], workers: int) -> list[str]:
     done = {j.name for j in jobs if j.finished()}
     for name in sorted(done):
         print(f"skip {name} (complete)", flush=True)
-    # dependencies of another job first, then the longest runs
+    # dependencies of another job first, then by group (Table 1 first), the longest runs first within a group
     needed = {a for j in jobs for a in j.after}
-    queue = sorted((j for j in jobs if j.name not in done), key=lambda j: (j.name not in needed, -_COST[j.method]))
+    queue = sorted((j for j in jobs if j.name not in done),
+                   key=lambda j: (j.name not in needed, j.group, -_COST.get(j.method, 1)))
     running: list[Job] = []
     failed: list[str] = []
     while queue or running:

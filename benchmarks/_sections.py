@@ -3,18 +3,20 @@
 A *section* is one task under one protocol. Its runs must all come from one commit with a clean tree, so that each
 number of the section can be traced to one version of the code; :func:`check_section` refuses anything else unless
 told otherwise, and then the section is marked. Spread over seeds is the sample standard deviation (ddof = 1), and
-a CaDM row is compared with its baseline by a paired bootstrap over seeds (:func:`paired_difference`).
+a CaDM row is compared with its baseline by the paired difference over seeds with a Student-t interval
+(:func:`paired_difference`).
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import os
 
 import numpy as np
 
-#: bootstrap resamples and the interval's level for :func:`paired_difference`
-BOOTSTRAP_RESAMPLES = 10_000
+#: the level of the interval of :func:`paired_difference`
 INTERVAL_LEVEL = 0.90
 
 
@@ -29,29 +31,43 @@ def format_cell(mean: float, std: float | None, n: int) -> str:
     return f"{mean:.1f} (n={n})" if std is None else f"{mean:.1f} +- {std:.1f} (n={n})"
 
 
-def paired_difference(ours: dict, baseline: dict, *, level: float = INTERVAL_LEVEL,
-                      resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> dict | None:
-    """Mean over seeds of ``ours[seed] - baseline[seed]`` with a percentile-bootstrap interval (seeds resampled).
+@functools.lru_cache(maxsize=None)
+def student_t_quantile(p: float, df: int) -> float:
+    """The ``p`` quantile (``p > 0.5``) of Student's t with ``df`` degrees of freedom, by integrating its density.
 
-    Only seeds present on both sides are paired; ``None`` with fewer than two pairs. With 3 to 5 seeds the
-    interval is rough (a bootstrap over so few pairs is too narrow rather than too wide), so read it as a guide to
-    which gaps are clearly real, not as a test.
+    Example:
+        >>> round(student_t_quantile(0.95, 2), 3), round(student_t_quantile(0.95, 4), 3)
+        (2.92, 2.132)
+    """
+    if not 0.5 < p < 1 or df < 1:
+        raise ValueError(f"need 0.5 < p < 1 and df >= 1, got {p}, {df}")
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    x = np.linspace(0.0, 200.0, 2_000_001)
+    pdf = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df))
+    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))])
+    return float(np.interp(p, cdf, x))
+
+
+def paired_difference(ours: dict, baseline: dict, *, level: float = INTERVAL_LEVEL) -> dict | None:
+    """Mean over seeds of ``ours[seed] - baseline[seed]`` with its Student-t interval.
+
+    Only seeds present on both sides are paired; ``None`` with fewer than two pairs. The interval is
+    ``mean +- t_{(1 + level) / 2, n - 1} * s / sqrt(n)`` (``s`` the sample std of the differences): with 3 seeds
+    ``t = 2.92``, so only a gap that is large and consistent over the seeds excludes 0. (A bootstrap over 3-5 pairs
+    is far too narrow: on null data its 90 % interval excluded 0 in 41 % of trials with 3 seeds.)
 
     Example:
         >>> d = paired_difference({0: 3.0, 1: 5.0, 2: 4.0}, {0: 1.0, 1: 2.0, 2: 2.0})
-        >>> d["mean"], d["n"], d["low"] > 0
-        (2.3333333333333335, 3, True)
+        >>> round(d["mean"], 3), d["n"], d["low"] > 0
+        (2.333, 3, True)
     """
     seeds = sorted(set(ours) & set(baseline))
     if len(seeds) < 2:
         return None
     diff = np.array([ours[s] - baseline[s] for s in seeds], dtype=float)
-    rng = np.random.default_rng(seed)
-    means = diff[rng.integers(0, diff.size, (resamples, diff.size))].mean(1)
-    tail = (1.0 - level) / 2 * 100
-    low, high = np.percentile(means, [tail, 100 - tail])
-    return {"mean": float(diff.mean()), "low": float(low), "high": float(high), "n": len(seeds), "seeds": seeds,
-            "level": level}
+    half = student_t_quantile((1 + level) / 2, diff.size - 1) * diff.std(ddof=1) / math.sqrt(diff.size)
+    return {"mean": float(diff.mean()), "low": float(diff.mean() - half), "high": float(diff.mean() + half),
+            "n": len(seeds), "seeds": seeds, "level": level, "interval": "student-t"}
 
 
 def format_difference(d: dict | None) -> str:
@@ -62,10 +78,11 @@ def format_difference(d: dict | None) -> str:
 
 
 def run_provenance(run: dict) -> tuple[str, bool]:
-    """``(commit, dirty)`` of a run's results (``dirty`` is true when the tree had uncommitted changes or the
-    run does not say)."""
+    """``(commit, dirty)`` of a run's results (``dirty`` is true when the tree had uncommitted changes, when the run
+    was resumed from another commit or tree, or when the run does not say)."""
     meta = run.get("metadata", {})
-    return str(meta.get("commit", "unknown")), meta.get("git_dirty") is not False
+    # a run resumed from another commit or tree keeps its first commit and says where it was resumed: not clean
+    return str(meta.get("commit", "unknown")), meta.get("git_dirty") is not False or "resumed_at" in meta
 
 
 def check_section(name: str, runs: list[dict], *, allow_dirty: bool, allow_mixed: bool) -> dict:
@@ -99,7 +116,7 @@ def check_section(name: str, runs: list[dict], *, allow_dirty: bool, allow_mixed
 
 
 def write_outputs(out: str, markdown: str, result: dict, compare_key: str = "by_selection") -> bool:
-    """Write ``out.md`` and ``out.json`` unless the existing JSON already holds the same ``result[compare_key]``.
+    """Write ``out.md`` and ``out.json`` unless both already hold this markdown and this ``result[compare_key]``.
 
     Regenerating an unchanged table then leaves both files (and their metadata) as they are. Returns whether the
     files were written.
@@ -111,7 +128,9 @@ def write_outputs(out: str, markdown: str, result: dict, compare_key: str = "by_
                 old = json.load(f)
         except ValueError:
             old = {}
-        if _plain(old.get(compare_key)) == _plain(result[compare_key]):
+        md_path = out + ".md"
+        same_md = os.path.isfile(md_path) and open(md_path).read() == markdown
+        if same_md and _plain(old.get(compare_key)) == _plain(result[compare_key]):
             return False
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out + ".md", "w") as f:
@@ -187,6 +206,5 @@ def legend(level: float = INTERVAL_LEVEL) -> str:
     return ("Cells: mean +- sample std (ddof = 1) over seeds (n = seeds) of the average evaluation return at the "
             "selected iteration; in brackets the paper's mean +- std over 5 runs (the paper reports its best "
             "evaluation during training). Below each task, the paired difference of each CaDM row and its baseline: "
-            f"the mean over seeds of (CaDM - baseline) on the same seed, with a {level:.0%} bootstrap interval over "
-            "seeds (\"real\" when the interval excludes 0; with 3-5 seeds a rough guide, not a test). Each section "
-            "names the commit its runs come from.")
+            f"the mean over seeds of (CaDM - baseline) on the same seed, with its {level:.0%} Student-t interval "
+            "(\"real\" when the interval excludes 0). Each section names the commit its runs come from.")

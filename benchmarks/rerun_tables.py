@@ -31,7 +31,7 @@ sys.path.insert(0, HERE)
 import table1  # noqa: E402
 import table2  # noqa: E402
 
-from torchrl_cadm.metadata import run_metadata  # noqa: E402
+from torchrl_cadm.metadata import provenance, run_metadata  # noqa: E402
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS  # noqa: E402
 
 #: rough relative cost of a run, so that long runs start first and the last ones running are short
@@ -54,6 +54,14 @@ class Job:
             return False
         with open(path) as f:
             return json.load(f).get("status") == "complete"
+
+    def recorded_commit(self) -> str | None:
+        """The commit the run's ``results.json`` records (``None`` before its first iteration)."""
+        path = os.path.join(self.run_dir, "results.json")
+        if not os.path.isfile(path):
+            return None
+        with open(path) as f:
+            return json.load(f).get("metadata", {}).get("commit")
 
     def launch(self) -> None:
         cmd = list(self.cmd)
@@ -99,9 +107,17 @@ def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str) -> 
     return jobs
 
 
-def run_all(jobs: list[Job], workers: int) -> list[str]:
-    """Run the unfinished jobs, ``workers`` at a time, dependencies first; return the names of failed jobs."""
+def run_all(jobs: list[Job], workers: int, commit: str | None = None) -> list[str]:
+    """Run the unfinished jobs, ``workers`` at a time, dependencies first; return the names of failed jobs.
+
+    With ``commit``, a run directory that already holds results of another commit is refused (it would be skipped
+    or resumed, and its section would mix two versions of the code)."""
     by_name = {j.name: j for j in jobs}
+    if commit is not None:
+        stale = [j.run_dir for j in jobs if j.recorded_commit() not in (None, commit)]
+        if stale:
+            raise SystemExit(f"{len(stale)} run directories hold results of another commit than {commit[:10]} (e.g. "
+                             f"{stale[0]}); remove them or pass another --root")
     for job in jobs:
         missing = [a for a in job.after if a not in by_name]
         if missing:
@@ -184,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     t1 = table1_jobs(_csv(args.table1_methods), _csv(args.table1_tasks), _csv(args.table1_seeds), args.preset, root)
     t2 = table2_jobs(_csv(args.table2_methods), _csv(args.table2_tasks), _csv(args.table2_seeds),
                      table2._pairs(args.frames, int), args.preset, root)
-    failed = run_all(t1 + t2, args.jobs)
+    failed = run_all(t1 + t2, args.jobs, commit=provenance()["commit"])
     kept1 = table1.copy_results([os.path.join(j.run_dir, "results.json") for j in t1 if j.finished()],
                                 table1.DEFAULT_RUNS)
     kept2 = []

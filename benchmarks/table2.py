@@ -129,12 +129,24 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
     """``{protocol: {"runs", "cells": {task: {label: {regime: cell}}}, "sections", "differences"}}`` over completed
     PPO runs; the same rules as Table 1 (one clean commit per section, sample std, paired differences)."""
     groups: dict = defaultdict(lambda: {"runs": [], "values": defaultdict(dict)})
+    seen: dict[tuple, str] = {}
     for path in files:
         with open(path) as f:
             run = json.load(f)
         if run.get("preset") != "ppo" or run.get("status") != "complete" or not run.get("summary"):
             continue
+        key = (_protocol(run), run["task"], run["method"], run["seed"])
+        if key in seen:  # the same run twice (a run dir and its copy): count it once
+            print(f"note: {path} repeats {seen[key]}; counted once", file=sys.stderr)
+            continue
+        seen[key] = path
         group = groups[_protocol(run)]
+        encoder = run.get("encoder_run")
+        if encoder:  # PPO + CaDM's encoder run belongs to the section's provenance too
+            group["runs"].append({"file": encoder["run_dir"], "method": "cadm_vanilla (encoder)", "task": run["task"],
+                                  "seed": run["seed"], "frames": 0, "commit": encoder["commit"],
+                                  "dirty": encoder.get("git_dirty") is not False or "resumed_at" in encoder,
+                                  "wall_time_s": 0.0, "frames_per_s": 0.0, "best_at_frames": 0})
         commit, dirty = run_provenance(run)
         group["runs"].append({"file": os.path.relpath(path, ROOT), "method": run["method"], "task": run["task"],
                               "seed": run["seed"], "frames": run["frames"], "commit": commit, "dirty": dirty,
@@ -176,7 +188,8 @@ def to_markdown(tables: dict) -> str:
             lines += ["", "Runs: " + ", ".join(f"{r['method']}/{r['task']}/s{r['seed']} ({r['frames']} frames, "
                                                f"{r['wall_time_s']:.0f} s, {r['frames_per_s']:.0f} frames/s)"
                                                for r in sorted(group["runs"], key=lambda r: (r["task"], r["method"],
-                                                                                               r["seed"]))), ""]
+                                                                                               r["seed"]))
+                                               if r["frames"]), ""]
     return "\n".join(lines) + "\n"
 
 

@@ -243,7 +243,7 @@ def test_batch_unit_is_validated():
     with pytest.raises(ValueError, match="valid batch units"):
         fit_model(rollout, flat_data([12], 10), epochs=1, batch_unit="rows")
     g_cfg, g_parts = paper_parts("grbal")
-    with pytest.raises(ValueError, match="at least 2 M = 32 steps"):
+    with pytest.warns(UserWarning, match="at least 2 M = 32 steps"):  # e.g. early CartPole data: no update
         fit_model(g_parts.loss, flat_data([20, 25], 16), epochs=1, batch_unit="window", segment_length=16,
                   valid_fraction=0.0)
 

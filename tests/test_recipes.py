@@ -15,7 +15,7 @@ from torchrl_cadm.training import DEFAULTS, method_names, resolve_config, train
 from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-RECIPES = ("cadm_pets", "cadm_vanilla", "pets", "vanilla_dm", "stacked_dm")
+RECIPES = ("cadm_pets", "cadm_vanilla", "pets", "vanilla_dm", "stacked_dm", "oracle_dm")
 
 
 def tiny(tmp_path, name="run", **over):
@@ -317,16 +317,33 @@ def test_table1_pairs_cadm_with_its_baseline_and_leaves_an_unchanged_table_alone
     table1 = _load_table1()
     runs = tmp_path / "runs"
     runs.mkdir()
-    for seed, (ours, base) in enumerate(((-400, -500), (-380, -520), (-450, -470))):
+    for seed, (ours, base) in enumerate(((-400, -500), (-380, -500), (-390, -500))):
         _fake_run(runs / f"c{seed}.json", "cadm_vanilla", "Vanilla + CaDM", seed, [0], [ours])
         _fake_run(runs / f"v{seed}.json", "vanilla_dm", "Vanilla DM", seed, [0], [base])
     out = table1.main([str(runs), "--out", str(tmp_path / "t")])
     diff = out["tables"]["cpu"]["differences"]["pendulum"]["Vanilla + CaDM - Vanilla DM"]["moderate"]
-    assert diff["mean"] == pytest.approx(((-400 + 500) + (-380 + 520) + (-450 + 470)) / 3)
-    assert diff["n"] == 3 and 0 < diff["low"] <= diff["mean"] <= diff["high"]
+    assert diff["mean"] == pytest.approx(110.0)
+    # the 90 % Student-t interval: 110 +- t(0.95, 2) * 10 / sqrt(3), t = 2.920
+    assert diff["n"] == 3 and diff["low"] == pytest.approx(110 - 2.920 * 10 / 3 ** 0.5, abs=0.01)
     assert out["tables"]["cpu"]["differences"]["pendulum"]["Vanilla + CaDM - Vanilla DM"]["train"]["mean"] == 0
     md_path, json_path = tmp_path / "t.md", tmp_path / "t.json"
     assert "| Vanilla + CaDM - Vanilla DM |" in md_path.read_text() and "(real)" in md_path.read_text()
     before = (md_path.read_bytes(), json_path.read_bytes())
     table1.main([str(runs), "--out", str(tmp_path / "t")])  # nothing changed: nothing rewritten
     assert (md_path.read_bytes(), json_path.read_bytes()) == before
+
+
+def test_paired_interval_keeps_its_level_on_null_data():
+    import numpy as np
+
+    table1 = _load_table1()  # puts benchmarks/ on the path
+    from _sections import paired_difference
+
+    rng = np.random.default_rng(0)
+    for n in (3, 5):
+        hits = 0
+        for _ in range(400):
+            d = paired_difference(dict(enumerate(rng.normal(size=n))), dict(enumerate(np.zeros(n))))
+            hits += d["low"] > 0 or d["high"] < 0
+        assert 0.05 < hits / 400 < 0.15, (n, hits)  # a 90 % interval excludes a true 0 about 10 % of the time
+    assert table1.PAIRS

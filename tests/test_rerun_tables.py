@@ -46,3 +46,16 @@ def test_a_failed_job_blocks_what_needs_it(tmp_path):
             rt.Job("ppo_cadm", str(tmp_path / "p"), _writer(tmp_path / "p"), "ppo_cadm", ("enc",))]
     assert sorted(rt.run_all(jobs, workers=2)) == ["enc", "ppo_cadm"]
     assert not os.path.exists(tmp_path / "p" / "results.json")
+
+
+def test_run_dirs_of_another_commit_are_refused(tmp_path):
+    import pytest
+
+    rt = _load()
+    run = tmp_path / "old"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps({"status": "complete", "metadata": {"commit": "aaa"}}))
+    job = rt.Job("old", str(run), _writer(run), "pets")
+    with pytest.raises(SystemExit, match="another commit"):
+        rt.run_all([job], workers=1, commit="bbb")
+    assert rt.run_all([job], workers=1, commit="aaa") == []  # the same commit: skipped as complete

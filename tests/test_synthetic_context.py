@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from synthetic import DampedGainTask, damped_gain_data
-from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder, StackedHistoryEncoder
+from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder, PhysicsContext, StackedHistoryEncoder
 from torchrl_cadm.objectives import CaDMLoss
 from torchrl_cadm.training.fit import fit_model, one_step_prediction_error
 
@@ -25,6 +25,9 @@ def _loss(kind: str) -> CaDMLoss:
     torch.manual_seed(0)
     if kind == "vanilla":
         return CaDMLoss(CaDMWorldModel(TASK, hidden=HIDDEN), mode="future")
+    if kind == "oracle":  # the true gain, normalized over the training range
+        enc = PhysicsContext(TASK, ranges={"gain": (min(TRAIN_GAINS), max(TRAIN_GAINS))})
+        return CaDMLoss(CaDMWorldModel(TASK, context_dim=enc.context_dim, hidden=HIDDEN), enc, mode="future")
     if kind == "stacked":
         enc = StackedHistoryEncoder(TASK.obs_dim, TASK.action_dim, K)
         return CaDMLoss(CaDMWorldModel(TASK, context_dim=enc.context_dim, hidden=HIDDEN), enc, mode="future")
@@ -41,7 +44,7 @@ def errors():
         train = damped_gain_data(TRAIN_GAINS, episodes_per_gain=6, episode_length=40, history_length=K, seed=0)
         test = damped_gain_data(TEST_GAINS, episodes_per_gain=3, episode_length=40, history_length=K, seed=1)
         out = {}
-        for kind in ("vanilla", "stacked", "cadm"):
+        for kind in ("vanilla", "stacked", "cadm", "oracle"):
             loss = _loss(kind)
             fit = fit_model(loss, train, epochs=30, batch_size=64, lr=3e-3, segment_length=M, seed=0)
             assert fit.train_loss[-1] < fit.train_loss[0]
@@ -65,3 +68,9 @@ def test_stacked_dm_reported_honestly(errors):
     # Stacked DM sees the same history as raw input: better than no history here, not asserted against CaDM
     stacked, vanilla = errors["stacked"].mean(), errors["vanilla"].mean()
     assert stacked < vanilla, (stacked.item(), vanilla.item())
+
+
+def test_the_oracle_bounds_the_learned_context(errors):
+    oracle, vanilla, cadm = errors["oracle"].mean(), errors["vanilla"].mean(), errors["cadm"].mean()
+    assert oracle < 0.5 * vanilla, (oracle.item(), vanilla.item())
+    assert oracle < 2.0 * cadm, (oracle.item(), cadm.item())  # no learned context should be far better than it

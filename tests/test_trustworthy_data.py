@@ -170,3 +170,62 @@ def test_the_loss_leaves_padding_out_of_the_context():
     junk.set(("history", "action"), junk.get(("history", "action")).masked_fill(pad, -5.0))
     assert bool(pad.any())
     assert torch.allclose(loss(seg)["loss_forward"], loss(junk)["loss_forward"])
+
+
+def test_physics_context_normalizes_over_the_train_range_and_drives_the_planner_policy():
+    from torchrl_cadm.modules import PhysicsContext
+
+    task = get_task("crippled_halfcheetah")
+    oracle = PhysicsContext(task)
+    assert oracle.context_dim == 6 and oracle.in_keys == [("physics", "crippled")]
+    mask = torch.zeros(2, 6)
+    mask[0, 1] = 1.0
+    z = oracle(TensorDict({("physics", "crippled"): mask}, [2]))["context"]
+    # actuators 0-3 are crippled in training (0/1 -> -1/1); 4 and 5 never are (constant: half-width 1)
+    assert torch.equal(z[0], torch.tensor([-1.0, 1.0, -1.0, -1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="misses parameter"):
+        PhysicsContext(get_task("pendulum"), ranges={"mass": (0.5, 1.5)})
+    # through what the recipe builds: the policy's context is each env's own normalized physics
+    spec = get_method("oracle_dm")
+    cfg = resolve_config({"task": "pendulum", "method": "oracle_dm", "preset": "tiny"})
+    parts = spec.build(spec, get_task("pendulum"), cfg)
+    env = make_env(get_task("pendulum"), "extreme", num_envs=3, seed=0)
+    td = parts.encoder(env.reset())
+    phys = torch.stack([td["physics", "mass"], td["physics", "length"]], -1)
+    assert torch.allclose(td["context"], (phys - 1.0) / 0.25)  # train range [0.75, 1.25] for both
+    assert bool((td["context"].abs() > 1).any())  # the extreme regime lies outside the training range
+    assert parts.policy(td)["action"].shape == (3, 1)
+
+
+def test_a_run_resumed_from_another_tree_keeps_its_first_commit_and_is_not_clean(tmp_path):
+    import time as _time
+
+    from torchrl_cadm.metadata import provenance, run_metadata
+
+    now = provenance()
+    first = {"commit": "0" * 40, "git_dirty": False}
+    meta = run_metadata(["x"], _time.time(), first)
+    assert meta["commit"] == first["commit"] and meta["resumed_at"] == now
+    assert "resumed_at" not in run_metadata(["x"], _time.time(), now)
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"))
+    from _sections import run_provenance
+
+    assert run_provenance({"metadata": meta}) == (first["commit"], True)
+    assert run_provenance({"metadata": {"commit": "c", "git_dirty": False}}) == ("c", False)
+
+
+def test_window_batches_without_a_full_window_skip_the_update_with_a_warning():
+    from tests.synthetic import DampedGainTask, damped_gain_data
+    from torchrl_cadm.modules import CaDMWorldModel
+    from torchrl_cadm.objectives import CaDMLoss
+    from torchrl_cadm.training import fit_model
+
+    data = damped_gain_data([1.0], episodes_per_gain=3, episode_length=5)  # 5 < 2 M = 8
+    loss = CaDMLoss(CaDMWorldModel(DampedGainTask(), hidden=(8,)), mode="future")
+    before = [p.clone() for p in loss.parameters()]
+    with pytest.warns(UserWarning, match="no update this fit"):
+        result = fit_model(loss, data, epochs=2, batch_size=2, segment_length=4, batch_unit="window", seed=0)
+    assert result.steps_per_epoch == 0 and all(map(torch.isnan, torch.tensor(result.train_loss)))
+    assert all(torch.equal(a, b) for a, b in zip(before, loss.parameters()))

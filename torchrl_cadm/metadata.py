@@ -8,7 +8,7 @@ import platform
 import shlex
 import subprocess
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 
@@ -55,12 +55,21 @@ def cpu_info() -> dict:
             "cpu_vector_extensions": None if flags is None else [f for f in _VECTOR_FLAGS if f in flags]}
 
 
-def run_metadata(argv: Sequence[str], start_time: float) -> dict:
+def provenance() -> dict:
+    """``{"commit", "git_dirty"}`` of the package's checkout now (what a run records when it starts)."""
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": _git("rev-parse", "HEAD") or "unknown", "git_dirty": None if status is None else bool(status)}
+
+
+def run_metadata(argv: Sequence[str], start_time: float, origin: Mapping | None = None) -> dict:
     """Describe a run: the exact command, git commit (and whether the tree had changes), date, machine, wall time.
 
     Args:
         argv: the command line (usually ``sys.argv``); recorded as ``python <argv...>``.
         start_time: ``time.time()`` taken when the run started; wall time is measured up to this call.
+        origin: the :func:`provenance` recorded when the run first started (``None``: now). A run resumed from
+            another commit or tree keeps its first ``commit`` / ``git_dirty`` and gets a ``resumed_at`` entry
+            with the current ones, so a results file never hides that two versions of the code made it.
 
     Returns:
         a JSON-serializable dict with keys ``command``, ``commit``, ``git_dirty``, ``date`` (UTC, ISO 8601),
@@ -71,12 +80,11 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
         >>> sorted(run_metadata(sys.argv, time.time()))[:3]
         ['command', 'commit', 'cpu_count']
     """
-    commit = _git("rev-parse", "HEAD")
-    status = _git("status", "--porcelain", "--untracked-files=no")
-    return {
+    now = provenance()
+    meta = {
         "command": "python " + " ".join(shlex.quote(a) for a in argv),
-        "commit": commit or "unknown",
-        "git_dirty": None if status is None else bool(status),
+        "commit": now["commit"],
+        "git_dirty": now["git_dirty"],
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
         "cpu_count": os.cpu_count(),
@@ -86,3 +94,6 @@ def run_metadata(argv: Sequence[str], start_time: float) -> dict:
         "python_version": platform.python_version(),
         "wall_time_s": round(time.time() - start_time, 3),
     }
+    if origin is not None and (origin["commit"], origin["git_dirty"]) != (now["commit"], now["git_dirty"]):
+        meta.update(commit=origin["commit"], git_dirty=origin["git_dirty"], resumed_at=now)
+    return meta

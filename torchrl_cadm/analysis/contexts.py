@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_cadm.analysis.collect import collect_transitions
-from torchrl_cadm.data.buffer import HISTORY_KEYS, history_inputs
+from torchrl_cadm.data.buffer import HISTORY_KEYS, encoder_context
 from torchrl_cadm.data.segments import TRAJ_KEY, episode_ids
 
 
@@ -140,8 +140,7 @@ def encode_contexts(
     device = param.device if param is not None else torch.device("cpu")
     out = []
     for chunk in data.reshape(-1).split(batch_size):
-        delta, action, mask = history_inputs(chunk.to(device), history_keys)
-        z = encoder.encode(delta, action, mask=mask)  # [E, n, ctx]
+        z = encoder_context(encoder, chunk.to(device), history_keys)  # [E, n, ctx]
         out.append((z.mean(0) if member is None else z[member]).cpu())
     return torch.cat(out)
 

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_cadm.analysis.rollouts import history_context, model_device, open_loop
-from torchrl_cadm.data.buffer import HISTORY_KEYS, history_inputs
+from torchrl_cadm.data.buffer import HISTORY_KEYS
 from torchrl_cadm.data.segments import TRAJ_KEY, SegmentIndex, episode_ids
 from torchrl_cadm.training.fit import one_step_prediction_error
 
@@ -86,7 +86,7 @@ def k_step_prediction_error(
         seg, s = index[rows], starts[rows]
         context = None
         if encoder is not None:
-            context = history_context(encoder, *history_inputs(data[s].to(device), history_keys))
+            context = history_context(encoder, data[s].to(device), history_keys)
         pred = open_loop(model, obs[s].to(device), action[seg].to(device), context, sample=sample)[:, :, -1]
         pred = pred.mean(0) if member is None else pred[member]
         errors.append((pred.cpu() - next_obs[seg[:, -1]]).pow(2).mean(-1))

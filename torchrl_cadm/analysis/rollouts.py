@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_cadm.analysis.collect import select_episodes
-from torchrl_cadm.data.buffer import HISTORY_KEYS, history_inputs
+from torchrl_cadm.data.buffer import HISTORY_KEYS, encoder_context
 from torchrl_cadm.data.segments import TRAJ_KEY, episode_ids
 from torchrl_cadm.planners import model_api
 
@@ -27,13 +27,10 @@ def model_device(module) -> torch.device:
     return torch.device("cpu") if param is None else param.device
 
 
-def history_context(encoder, delta: torch.Tensor, action: torch.Tensor,
-                    mask: torch.Tensor | None = None) -> torch.Tensor | None:
-    """Member-leading context ``[E, *B, ctx]`` of histories ``[*B, K, .]`` with their ``[*B, K]`` real-slot ``mask``
-    (``None`` without encoder)."""
-    if encoder is None:
-        return None
-    return encoder.encode(delta, action.to(delta.dtype), mask=mask)
+def history_context(encoder, data: TensorDictBase, history_keys=HISTORY_KEYS) -> torch.Tensor | None:
+    """Member-leading context ``[E, *B, ctx]`` of the steps of ``data`` (``None`` without encoder; the oracle
+    ``PhysicsContext`` reads the physics entries instead of the history)."""
+    return None if encoder is None else encoder_context(encoder, data, history_keys)
 
 
 @torch.no_grad()
@@ -155,7 +152,7 @@ def compare_rollout(
     actions = ep.get(action_key)[start : start + horizon].unsqueeze(0)
     context = None
     if encoder is not None:
-        context = history_context(encoder, *history_inputs(ep[start : start + 1], history_keys))
+        context = history_context(encoder, ep[start : start + 1], history_keys)
     pred = open_loop(model, s0, actions, context, sample=sample)[:, 0]  # [E, H, D]
     true = torch.cat([s0, ep.get(next_observation_key)[start : start + horizon]])
     predicted = torch.cat([s0.unsqueeze(0).expand(pred.shape[0], 1, -1), pred], dim=1)

@@ -52,6 +52,19 @@ def history_inputs(data: TensorDictBase, history_keys: Sequence[NestedKey] = HIS
     return delta, action, (None if mask is None else mask.bool())
 
 
+def encoder_context(encoder, data: TensorDictBase, history_keys: Sequence[NestedKey] = HISTORY_KEYS) -> torch.Tensor:
+    """Member-leading context ``[E (or 1), *B, ctx]`` that ``encoder`` gives the steps of ``data``.
+
+    A history encoder (``ContextEncoder``, ``StackedHistoryEncoder``) reads the history entries (see
+    :func:`history_inputs`); one with ``reads_history = False`` (the oracle ``PhysicsContext``) reads its own
+    ``in_keys`` through ``encode_tensordict``.
+    """
+    if not getattr(encoder, "reads_history", True):
+        return encoder.encode_tensordict(data).unsqueeze(0)
+    delta, action, mask = history_inputs(data, history_keys)
+    return encoder.encode(delta, action, mask=mask)
+
+
 def gather_segments(
     data: TensorDictBase,
     index: torch.Tensor,

@@ -30,6 +30,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -255,6 +256,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     train_curve: list[dict] = []
     probe_curve = parts["probe_log"] or []
     frames, updates, elapsed = 0, 0, 0.0
+    origin = rd.provenance()  # the commit and tree the run starts from (kept across resumes)
     ckpt_path = os.path.join(run_dir, ckpt.CHECKPOINT_NAME)
     if os.path.isfile(ckpt_path):
         state = ckpt.load_checkpoint(ckpt_path, cfg["device"])
@@ -266,6 +268,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         frames, elapsed = extra["frames"], extra["elapsed_s"]
         history, train_curve = list(extra["history"]), list(extra["train_curve"])
         probe_curve = list(extra.get("probe_curve", []))
+        origin = extra.get("provenance", origin)
         if verbose:
             print(f"[torchrl_cadm] resumed after {frames} frames ({updates} updates)", flush=True)
     logger = make_logger(cfg, run_dir)
@@ -300,14 +303,17 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         bar = tqdm(total=total, initial=frames, desc=f"{cfg['method']}/{task.name}", unit="frames",
                    dynamic_ncols=True)
 
+    encoder_run = _encoder_run(cfg)
+
     def results() -> dict:
-        meta = rd.run_metadata(list(argv if argv is not None else sys.argv), start)
+        meta = rd.run_metadata(list(argv if argv is not None else sys.argv), start, origin)
         meta["wall_time_s"] = round(elapsed + time.time() - start, 3)
         meta["session_wall_time_s"] = round(time.time() - start, 3)
         return {"metadata": meta, "status": status, "method": cfg["method"],
                 "method_label": METHOD_LABELS[cfg["method"]], "task": task.name, "seed": cfg["seed"],
                 "preset": "ppo", "paper_protocol": not departures, "protocol_departures": departures,
                 "config": cfg, "frames": frames, "iterations": history, "train_curve": train_curve,
+                **({"encoder_run": encoder_run} if encoder_run else {}),
                 **({"probe_curve": probe_curve} if probe_curve else {}), "summary": summarize_run(history)}
 
     def evaluate_now() -> dict | None:
@@ -320,7 +326,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         state = {"iteration": updates, "models": {k: m.state_dict() for k, m in models.items()},
                  "optimizer": optimizer.state_dict(), "rng": ckpt.rng_state(),
                  "extra": {"frames": frames, "elapsed_s": elapsed + time.time() - start, "history": history,
-                           "train_curve": train_curve, "probe_curve": probe_curve}}
+                           "train_curve": train_curve, "probe_curve": probe_curve, "provenance": origin}}
         ckpt.save_checkpoint(ckpt_path, state)
         rd.write_json(os.path.join(run_dir, rd.RESULTS_NAME), results())
         if history:
@@ -388,3 +394,18 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         title = f"{METHOD_LABELS[cfg['method']]} on {task.name} ({frames} frames, {out['metadata']['wall_time_s']:.0f} s)"
         print(format_table(out["summary"], title), flush=True)
     return out
+
+
+def _encoder_run(cfg) -> dict | None:
+    """Where PPO + CaDM's frozen encoder comes from: its run directory and that run's commit and tree (so the
+    tables can check that the encoder and the PPO runs come from one version of the code)."""
+    run_dir = (cfg.get("context") or {}).get("cadm_run_dir") if cfg["method"] == "ppo_cadm" else None
+    if not run_dir:
+        return None
+    path = os.path.join(run_dir, rd.RESULTS_NAME)
+    meta = {}
+    if os.path.isfile(path):
+        with open(path) as f:
+            meta = json.load(f).get("metadata", {})
+    return {"run_dir": os.path.abspath(run_dir), "commit": meta.get("commit", "unknown"),
+            "git_dirty": meta.get("git_dirty"), **({"resumed_at": meta["resumed_at"]} if "resumed_at" in meta else {})}

@@ -1,11 +1,12 @@
 """Models: batched ensemble MLPs, normalizers, history encoders, the forward / backward dynamics
-and the GrBAL / ReBAL meta-RL models."""
+the GrBAL / ReBAL meta-RL models, and the oracle context (the true physics)."""
 
 from torchrl_cadm.modules.context import ContextEncoder, StackedHistoryEncoder
 from torchrl_cadm.modules.dynamics import BackwardModel, CaDMWorldModel
 from torchrl_cadm.modules.ensemble import EnsembleLinear, EnsembleMLP, get_activation
 from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker
 from torchrl_cadm.modules.normalizer import Normalizer
+from torchrl_cadm.modules.oracle import PhysicsContext
 from torchrl_cadm.modules.rebal import ReBALDynamics, ReBALStateTracker
 
 __all__ = [
@@ -17,6 +18,7 @@ __all__ = [
     "GrBALDynamics",
     "GrBALHistoryPacker",
     "Normalizer",
+    "PhysicsContext",
     "ReBALDynamics",
     "ReBALStateTracker",
     "StackedHistoryEncoder",

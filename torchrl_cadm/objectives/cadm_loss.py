@@ -79,7 +79,8 @@ class CaDMLoss(LossModule):
     Args:
         forward_model: a ``CaDMWorldModel`` (``normalized_output``, ``normalized_target``,
             ``weight_decay_loss``, ``ensemble_size``, ``probabilistic``).
-        context_encoder: a ``ContextEncoder`` / ``StackedHistoryEncoder`` (``encode``), or ``None``
+        context_encoder: a ``ContextEncoder`` / ``StackedHistoryEncoder`` (``encode``), a ``PhysicsContext`` (the
+            oracle: ``reads_history = False``, ``encode_tensordict`` on its own ``in_keys``), or ``None``
             for models without context (Vanilla DM, PE-TS).
         backward_model: a ``BackwardModel`` (same API as the forward model, predicting ``s_t`` from
             ``s_{t+1}``), or ``None``.
@@ -174,7 +175,9 @@ class CaDMLoss(LossModule):
 
     def _set_in_keys(self) -> None:
         keys = [self.tensor_keys.observation, self.tensor_keys.action, self.tensor_keys.next_observation]
-        if self.context_encoder is not None:
+        if self.context_encoder is not None and not self._reads_history:
+            keys += list(self.context_encoder.in_keys)  # e.g. the oracle's physics entries
+        elif self.context_encoder is not None:
             keys += [self.tensor_keys.history_observation_delta, self.tensor_keys.history_action,
                      self.tensor_keys.history_mask]
         self.in_keys = keys + [self.tensor_keys.segment_mask]
@@ -206,7 +209,10 @@ class CaDMLoss(LossModule):
         else:
             mask = torch.ones(obs.shape[:-1], dtype=torch.bool, device=obs.device)
         context = None
-        if self.context_encoder is not None:
+        if self.context_encoder is not None and not self._reads_history:
+            z = self._as_members(self.context_encoder.encode_tensordict(td[..., 0]), nd)  # [E or 1, B, ctx]
+            context = z.expand(self.ensemble_size, *z.shape[1:]).unsqueeze(-2)
+        elif self.context_encoder is not None:
             delta = self._as_members(td.get(k.history_observation_delta)[..., 0, :, :], nd)
             hist_action = self._as_members(td.get(k.history_action)[..., 0, :, :], nd).to(delta.dtype)
             hist_mask = td.get(k.history_mask, None)
@@ -214,6 +220,10 @@ class CaDMLoss(LossModule):
                 hist_mask = self._as_members(hist_mask[..., 0, :], nd).bool()
             context = self.encode(delta, hist_action, hist_mask).unsqueeze(-2)  # [E, B, 1, ctx]: shared over M
         return obs, action, next_obs, mask, context
+
+    @property
+    def _reads_history(self) -> bool:
+        return bool(getattr(self.context_encoder, "reads_history", True))
 
     def encode(self, delta: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Context ``[E, B, ctx]`` from member-leading histories ``[E or 1, B, K, *]`` (``mask``: ``[E or 1, B, K]``

@@ -42,6 +42,7 @@ per epoch.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -49,7 +50,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_cadm.data.buffer import HISTORY_KEYS, gather_segments, history_inputs
+from torchrl_cadm.data.buffer import HISTORY_KEYS, encoder_context, gather_segments
 from torchrl_cadm.data.segments import DONE_KEY, TRAJ_KEY, SegmentIndex, bootstrap_starts, episode_ids
 
 PREDICTION_TERMS = ("loss_forward", "loss_backward")
@@ -238,14 +239,17 @@ def _units(batch_unit: str, loss_module, data, index: SegmentIndex, train_starts
             return starts[(position[starts] >= m) & (position[starts] + m <= length[starts])]
 
         train = full(train_starts)
-        if train.numel() == 0:
-            raise ValueError(f"batch_unit='window' needs train episodes of at least 2 M = {2 * m} steps (a window is "
-                             f"the M steps of a segment and the M before it); the longest has "
-                             f"{int(length[train_starts].max()) if train_starts.numel() else 0}")
         frames = train_starts.numel()
+        if train.numel() == 0:  # e.g. early CartPole data: every episode fails before 2 M steps
+            warnings.warn(f"batch_unit='window' needs train episodes of at least 2 M = {2 * m} steps (a window is the M "
+                          f"steps of a segment and the M before it); the longest has "
+                          f"{int(length[train_starts].max()) if train_starts.numel() else 0}: no update this fit",
+                          stacklevel=3)
+            frames = 0
         held = full(valid_starts)
         held = held[(position[held] - m) % (2 * m) == 0]  # disjoint windows tiling each held-out episode
-        return _Units(train, held, segments, steps_per_epoch=lambda b: max(frames // (2 * m * b), 1))
+        return _Units(train, held, segments,
+                      steps_per_epoch=lambda b: max(frames // (2 * m * b), 1) if frames else 0)
     if batch_unit == "episode":
         whole = SegmentIndex(index.episode, int(length.max()))
 
@@ -365,9 +369,12 @@ def fit_model(
             out.set("prediction_loss", _prediction_loss(out))
             outs.append(out.detach())
             weights.append(ids.shape[1])
-        train = _mean_entries(outs, weights)
-        result.train_loss.append(train["prediction_loss"])
-        result._log("train", train)
+        if outs:
+            train = _mean_entries(outs, weights)
+            result.train_loss.append(train["prediction_loss"])
+            result._log("train", train)
+        else:  # no unit to train on (see the window unit)
+            result.train_loss.append(float("nan"))
         if units.valid.numel():
             loss_module.eval()
             valid = _evaluate_units(loss_module, units.gather, units.valid)
@@ -425,8 +432,7 @@ def one_step_prediction_error(
         action = chunk.get(action_key).to(obs.dtype)
         context = None
         if context_encoder is not None:
-            delta, hist_action, mask = history_inputs(chunk, history_keys)
-            context = context_encoder.encode(delta, hist_action, mask=mask)
+            context = encoder_context(context_encoder, chunk, history_keys)
         pred = forward_model.predict(obs.unsqueeze(0), action.unsqueeze(0), context, sample=False)
         pred = pred.mean(0) if member is None else pred[member]
         sq = (pred - next_obs).pow(2)

@@ -132,19 +132,19 @@ def collect(env, policy, num_episodes: int, seed: int, exclude_keys: Sequence = 
     try:
         for batch in collector:  # [num_envs, chunk]
             batches.append(batch.exclude(*_DROP_KEYS, *exclude_keys))
-            finished += batch.get(("next", "done")).reshape(num_envs, -1).sum(-1)
+            finished += batch.get(("next", "done")).reshape(num_envs, -1).sum(-1).cpu()
             if bool((finished >= quota).all()):
                 break
     finally:
         collector.shutdown(close_env=False)
     data = torch.cat(batches, dim=1)  # [num_envs, T]
-    done = data.get(("next", "done")).reshape(num_envs, -1).long()
+    done = data.get(("next", "done")).reshape(num_envs, -1).long().cpu()
     # keep step t of env i while fewer than quota[i] of its episodes ended before t
     ended_before = done.cumsum(-1) - done
     keep = ended_before < quota.unsqueeze(-1)
-    data = data[keep]  # flat, env by env, time order within each env
-    ids = data.get(TRAJ_KEY).reshape(-1)
-    reward = data.get(("next", "reward")).reshape(-1).double()
+    data = data[keep.to(data.device)]  # flat, env by env, time order within each env
+    ids = data.get(TRAJ_KEY).reshape(-1).cpu()
+    reward = data.get(("next", "reward")).reshape(-1).double().cpu()
     uniq, inv = torch.unique_consecutive(ids, return_inverse=True)
     returns = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, reward)
     # one dtype across iterations: random one-hot actions come as int64, the planner's as float
@@ -276,6 +276,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     buffer = make_replay_buffer(capacity, segment_length=m["future_length"], batch_size=p["batch_size"])
     history: list[dict] = []
     first, next_traj, elapsed = 0, 0, 0.0
+    origin = rd.provenance()  # the commit and tree the run starts from (kept across resumes)
     ckpt_path = os.path.join(run_dir, ckpt.CHECKPOINT_NAME)
     if os.path.isfile(ckpt_path):
         restored = ckpt.restore_training_state(ckpt.load_checkpoint(ckpt_path, cfg["device"]), modules=parts.modules,
@@ -283,6 +284,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         first = restored["iteration"] + 1
         history = list(restored["extra"]["history"])
         next_traj, elapsed = restored["extra"]["next_traj_id"], restored["extra"]["elapsed_s"]
+        origin = restored["extra"].get("provenance", origin)
         if verbose:
             print(f"[torchrl_cadm] resumed after iteration {restored['iteration']}", flush=True)
     logger = make_logger(cfg, run_dir)
@@ -304,7 +306,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     bar = _Progress(bool(cfg["progress"]), p["iterations"], first, f"{cfg['method']}/{cfg['task']}")
 
     def results() -> dict:
-        meta = rd.run_metadata(list(argv if argv is not None else sys.argv), start)
+        meta = rd.run_metadata(list(argv if argv is not None else sys.argv), start, origin)
         meta["wall_time_s"] = round(elapsed + time.time() - start, 3)
         meta["session_wall_time_s"] = round(time.time() - start, 3)
         return {"metadata": meta, "status": status, "method": cfg["method"], "method_label": spec.label,
@@ -351,7 +353,8 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             log_scalars(logger, scalars, it)
             ckpt.save_checkpoint(ckpt_path, ckpt.training_state(
                 iteration=it, modules=parts.modules, optimizer=optimizer, buffer=buffer,
-                extra={"history": history, "next_traj_id": next_traj, "elapsed_s": elapsed + time.time() - start}))
+                extra={"history": history, "next_traj_id": next_traj, "elapsed_s": elapsed + time.time() - start,
+                       "provenance": origin}))
             _write_outputs(run_dir, results(), cfg)
             ev_text = " ".join(f"{r}={v['mean']:.1f}" for r, v in (evaluation or {}).items())
             bar.advance(f"it {it}: collect={record['collect_return']['mean']:.1f} {ev_text}")

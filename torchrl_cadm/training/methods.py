@@ -5,7 +5,7 @@ Every recipe runs the same loop (:func:`torchrl_cadm.training.loop.train`); what
 resolved config: the named modules (checkpointed and optimized together), the loss module given to
 ``fit_model``, the world model the planner drives, and the policy (context encoder, then planner).
 
-Methods shipped: ``vanilla_dm``, ``stacked_dm``, ``pets``, ``cadm_vanilla``, ``cadm_pets`` here, ``grbal`` and
+Methods shipped: ``vanilla_dm``, ``stacked_dm``, ``pets``, ``cadm_vanilla``, ``cadm_pets`` and the ``oracle_dm`` bound here, ``grbal`` and
 ``rebal`` in :mod:`torchrl_cadm.training.methods_meta`. Other methods register their own ``build`` with
 :func:`register_method`; a build may return any loss module with ``loss_*`` outputs and any model the planners
 accept (see ``planners/model_api.py``).
@@ -61,7 +61,8 @@ class MethodSpec:
         build: ``build(spec, task, cfg) -> MethodParts``.
         ensemble_size: default number of ensemble members.
         probabilistic: default probabilistic (Gaussian NLL) members.
-        encoder: ``"context"`` (CaDM), ``"stacked"`` (Stacked DM) or ``None``.
+        encoder: ``"context"`` (CaDM), ``"stacked"`` (Stacked DM), ``"oracle"`` (the true physics,
+            :class:`~torchrl_cadm.modules.PhysicsContext`) or ``None``.
         backward: whether the loss has CaDM's backward terms.
         config_defaults: per-preset config overrides of this method (``{preset: {group: {key: value}}}``).
         validate: ``None`` or ``validate(cfg)``, called on the resolved config before any work; raises a
@@ -152,7 +153,7 @@ def build_context_model(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
         task: the task.
         cfg: a resolved recipe config (``model`` and ``planner`` groups).
     """
-    from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder, StackedHistoryEncoder
+    from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder, PhysicsContext, StackedHistoryEncoder
     from torchrl_cadm.objectives import CaDMLoss
 
     m = cfg["model"]
@@ -163,11 +164,13 @@ def build_context_model(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
                                  hidden=tuple(m["encoder_hidden"]), ensemble_size=ens)
     elif spec.encoder == "stacked":
         encoder = StackedHistoryEncoder(task.obs_dim, task.action_dim, k, ensemble_size=ens)
+    elif spec.encoder == "oracle":
+        encoder = PhysicsContext(task)
     ctx_dim = int(getattr(encoder, "context_dim", 0)) if encoder is not None else 0
     hidden = tuple(m["hidden"])
     world = CaDMWorldModel(task, context_dim=ctx_dim, ensemble_size=ens, probabilistic=m["probabilistic"],
                            hidden=hidden)
-    if encoder is not None:  # one set of action statistics for the model and its encoder (fidelity mod-3)
+    if hasattr(encoder, "share_action_normalizer"):  # one set of action statistics for model and encoder (mod-3)
         encoder.share_action_normalizer(world.action_normalizer)
     modules: dict[str, nn.Module] = {"world_model": world}
     backward = None
@@ -186,8 +189,8 @@ def build_context_model(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
     device = torch.device(cfg["device"])
     for module in (*modules.values(), loss):
         module.to(device)
-    planner = build_planner(world, task, cfg["planner"], per_member_context=encoder is not None and ens > 1,
-                            device=device)
+    per_member = encoder is not None and int(getattr(encoder, "ensemble_size", 1)) > 1  # [B, E, ctx] contexts
+    planner = build_planner(world, task, cfg["planner"], per_member_context=per_member, device=device)
     return MethodParts(modules=modules, loss=loss, world_model=world, encoder=encoder,
                        policy=make_policy(encoder, planner))
 
@@ -212,6 +215,9 @@ for _spec in (
                fixed_departures=(_ROW_ZERO,)),
     MethodSpec("cadm_pets", "PE-TS + CaDM", build_context_model, ensemble_size=5, probabilistic=True,
                encoder="context", backward=True, fixed_departures=(_ROW_ZERO,)),
+    # ours, not the paper's: Vanilla DM given the true, normalized physics; an upper bound for any learned context
+    MethodSpec("oracle_dm", "Oracle DM (ours)", build_context_model, encoder="oracle",
+               fixed_departures=("rec-11: not a method of the paper or of the original code (the oracle bound)",)),
 ):
     register_method(_spec)
 

@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from torchrl_cadm.metadata import run_metadata  # noqa: F401  (re-exported for the loop)
+from torchrl_cadm.metadata import provenance, run_metadata  # noqa: F401  (re-exported for the loops)
 
 CONFIG_NAME = "config.yaml"
 RESULTS_NAME = "results.json"

@@ -1,6 +1,6 @@
 """``fit_model``: fit a dynamics loss on the transitions of a replay buffer for a number of epochs.
 
-Procedure (the original's ``fit``, without its inert early stop):
+Procedure (the original's ``fit``, without its inert early stop; ``patience`` adds a working one):
 
 1. refit every normalizer on all stored data (``loss_module.fit_normalizers``);
 2. split the segment starts into train and held-out sets by whole episodes;
@@ -9,7 +9,10 @@ Procedure (the original's ``fit``, without its inert early stop):
    (batches ``[E, batch_size, *]``);
 4. per epoch: the train units in batches of ``batch_size`` (one Adam step per batch on the sum of the
    ``loss_*`` entries), then the held-out loss (forward + backward prediction terms, no regularizers) over
-   every held-out unit, every member on the same ones.
+   every held-out unit, every member on the same ones;
+5. with ``patience``: stop once the held-out loss has not improved (strictly below its best so far) for
+   ``patience`` epochs in a row, or at ``epochs`` (the cap), and load the parameters and buffers of the best
+   epoch back into ``loss_module`` (the optimizer's state is left as it was at the last epoch).
 
 Batch units (``protocol.batch_unit`` in the recipes). ``N`` is the number of train frames, ``M`` the segment
 length, ``B`` the batch size:
@@ -74,6 +77,10 @@ class FitResult:
         num_train_units, num_valid_units: train / held-out units of ``batch_unit`` (segments, one-step
             samples, full windows or episodes).
         steps_per_epoch: optimizer steps per epoch.
+        best_epoch: with ``patience``, the 0-based epoch (an index into ``valid_loss``) of the lowest held-out
+            loss, whose parameters ``loss_module`` holds after the fit; ``None`` without ``patience``.
+        stopped_early: with ``patience``, whether the fit stopped before ``epochs`` (``len(train_loss)`` is the
+            number of epochs run).
     """
 
     train_loss: list[float] = field(default_factory=list)
@@ -87,6 +94,8 @@ class FitResult:
     num_train_units: int = 0
     num_valid_units: int = 0
     steps_per_epoch: int = 0
+    best_epoch: int | None = None
+    stopped_early: bool = False
 
     def _log(self, prefix: str, values: dict[str, float]) -> None:
         for name, value in values.items():
@@ -106,6 +115,8 @@ class FitResult:
             "num_train_units": self.num_train_units,
             "num_valid_units": self.num_valid_units,
             "steps_per_epoch": self.steps_per_epoch,
+            "best_epoch": self.best_epoch,
+            "stopped_early": self.stopped_early,
         }
 
 
@@ -281,6 +292,7 @@ def fit_model(
     traj_key: NestedKey = TRAJ_KEY,
     done_key: NestedKey = DONE_KEY,
     progress: bool = False,
+    patience: int | None = None,
 ) -> FitResult:
     """Fit ``loss_module`` on the transitions stored in ``buffer``.
 
@@ -307,6 +319,10 @@ def fit_model(
         seed: seed of the split, bootstrap and shuffling (default: torch's global generator).
         traj_key, done_key: how episodes are found (see :func:`~torchrl_cadm.data.episode_ids`).
         progress: show a tqdm bar over epochs.
+        patience: ``None`` (default): run all ``epochs``. An int ``p >= 1``: early stopping on the held-out
+            prediction loss: stop when it has not improved for ``p`` epochs, ``epochs`` being the cap, and restore
+            the parameters of the best epoch (``FitResult.best_epoch``, ``stopped_early``). Needs held-out
+            episodes: a ``ValueError`` when ``valid_fraction`` is 0 or the split holds none out.
 
     Returns:
         a :class:`FitResult` with per-epoch train and held-out losses and the steps per epoch.
@@ -320,6 +336,12 @@ def fit_model(
         raise ValueError(f"need epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}")
     if batch_unit not in BATCH_UNITS:
         raise ValueError(f"unknown batch_unit {batch_unit!r}; valid batch units: {', '.join(BATCH_UNITS)}")
+    if patience is not None:
+        if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
+            raise ValueError(f"patience must be None or an int >= 1, got {patience!r}")
+        if valid_fraction <= 0:
+            raise ValueError(f"patience={patience} stops on the held-out loss, but valid_fraction={valid_fraction} "
+                             "holds no episode out: pass valid_fraction > 0 (e.g. 0.1), or patience=None")
     if segment_length is None:
         segment_length = getattr(getattr(buffer, "sampler", None), "segment_length", 10)
     generator = None if seed is None else torch.Generator().manual_seed(seed)
@@ -330,6 +352,12 @@ def fit_model(
     train_starts, valid_starts = index.split_by_episode(valid_fraction, generator)
     keys = list(loss_module.in_keys)
     units = _units(batch_unit, loss_module, data, index, train_starts, valid_starts, keys)
+    if patience is not None and units.valid.numel() == 0:
+        raise ValueError(f"patience={patience} stops on the held-out loss, but no held-out {batch_unit} unit was "
+                         f"found: {index.num_episodes} episode(s) with valid_fraction={valid_fraction} hold out "
+                         f"{int(torch.unique(index.episode_number(valid_starts)).numel())} (at most "
+                         f"floor(valid_fraction x episodes)); collect at least {math.ceil(1 / valid_fraction)} "
+                         "episodes or raise valid_fraction (or pass patience=None)")
     ensemble_size = int(getattr(loss_module, "ensemble_size", 1))
     if units.steps_per_epoch is None:  # one pass over (a per-member bootstrap of) the train units
         boot = bootstrap_starts(units.train, ensemble_size, generator)  # [E or 1, n]
@@ -349,7 +377,8 @@ def fit_model(
         from tqdm.auto import tqdm
 
         epoch_iter = tqdm(epoch_iter, desc="fit", unit="epoch")
-    for _ in epoch_iter:
+    best_loss, best_state, waited = math.inf, None, 0
+    for epoch in epoch_iter:
         if units.steps_per_epoch is None:
             order = torch.argsort(torch.rand(boot.shape, generator=generator), dim=1)
             shuffled = torch.gather(boot, 1, order)
@@ -385,6 +414,19 @@ def fit_model(
             result.valid_loss.append(float("nan"))
         if progress:
             epoch_iter.set_postfix(train=result.train_loss[-1], valid=result.valid_loss[-1])
+        if patience is not None:
+            if result.valid_loss[-1] < best_loss:  # nan never improves
+                best_loss, result.best_epoch, waited = result.valid_loss[-1], epoch, 0
+                best_state = {k: v.detach().clone() for k, v in loss_module.state_dict().items()}
+            else:
+                waited += 1
+            if waited >= patience and epoch + 1 < epochs:
+                result.stopped_early = True
+                break
+    if progress:
+        epoch_iter.close()
+    if best_state is not None:
+        loss_module.load_state_dict(best_state)
     return result
 
 

@@ -1,26 +1,87 @@
-"""Held-out one-step prediction error of Vanilla DM vs Vanilla+CaDM on train, moderate and extreme physics.
+"""Held-out prediction error against the physics: Vanilla DM, Vanilla + CaDM and the oracle, trained to convergence.
 
-Random-action episodes from the training parameter set train both models (same data, epochs, batch
-size and segment sampling; Vanilla DM with the ``"future"`` mode and no context, Vanilla+CaDM with the
-``"future_backward"`` mode, K = M = 10, beta = 0.5). Fresh random-action episodes from each regime
-(``train`` = new episodes from the training set) are the held-out data. The error is the MSE of the
-mean one-step prediction in raw observation units, averaged over state dimensions and transitions.
+The paper's Fig. 4b and its supplement (issue 12, section 1). Per task and seed:
 
-Writes ``benchmarks/results/prediction_error.json`` (per task, method and regime the mean held-out
-error, plus per-episode errors with their physics, the fit curves and the run metadata) and
-``benchmarks/results/prediction_error_<task>.png`` (error against mass, the paper's Figure 4b).
+1. random-action episodes of the training parameter set (the seed sets the env, the physics draws and the actions);
+2. every method is fit on those same transitions with ``fit_model`` (the same held-out episodes, segment batches and
+   shuffling; the model initialized from the seed) until the held-out prediction loss has not improved for
+   ``--patience`` epochs (``--max-epochs`` caps it), the parameters of the best epoch restored:
 
-Run: ``python benchmarks/prediction_error.py`` (defaults: ~10 min per task on 2 shared cores), or one
-process per task (``--tasks pendulum`` / ``--tasks halfcheetah``: each merges its entry into the same file);
-``--quick --out /tmp/x.json`` for a smoke run.
+   - ``vanilla_dm``: the 4x200 forward model, no context (``CaDMLoss`` mode ``"future"``);
+   - ``vanilla_cadm``: the same model with a 10-d context from the 256-128-64 encoder of the last K = 10
+     transitions, future (M = 10) and backward terms, beta = 0.5 (mode ``"future_backward"``);
+   - ``oracle_dm``: the same model given the true physics, normalized over the training range
+     (:class:`~torchrl_cadm.modules.PhysicsContext`) in place of the learned context: what any context can reach;
+   - ``stacked_dm`` (``--stacked``): the model given the flattened, normalized history itself;
+
+3. fresh random-action episodes of each regime (``train`` = new episodes of the training set) are the test data:
+   the open-loop k-step error (k = 1, 10, 20; k = 1 is the one-step error) of the mean prediction, MSE in raw
+   observation units averaged over state dims and start transitions, context from the history at the start;
+4. the linear-probe R^2 of each physics parameter from CaDM's context on the test data (pooled over regimes and
+   per regime, fitted on 70 % of the episodes; ``benchmarks/context_analysis.py``'s probe), and from the same
+   encoder at a random initialization (normalizers fitted, no training) as the floor.
+
+Reported per task: errors per method / regime / k (mean and sample std over seeds, per-seed values); the per-seed
+ratio to Vanilla DM (mean, sample std over seeds); where each context method lands between Vanilla DM (0) and the
+oracle (1): ``(E_vanilla - E_method) / (E_vanilla - E_oracle)`` per seed, and from the seed-mean errors
+(``of_means``); the probe R^2; fit curves, epochs run, best epoch and timings. Written: the task's entry in
+``benchmarks/results/prediction_error.json`` (merged: other tasks' entries, e.g. from a parallel process, are kept;
+rewritten after every seed with ``"complete": false`` until the last) and
+``benchmarks/results/prediction_error_<task>.png`` (a row per k, a column per physics parameter, a line per method,
+the training range shaded; CrippledHalfCheetah's axis is which actuators are crippled).
+
+Departures from the paper's fitting: a batch holds 256 segments of M = 10 steps for every method (the ``cpu``
+preset's ``segment`` unit; the original fits CaDM on 256 one-step samples and Vanilla DM on 32), Vanilla DM uses the
+M one-step terms of each segment (mode ``"future"``), and the data are random actions only (no planner data).
+
+Data size, measured with this script (AMD EPYC, AVX2, 1 torch thread; the 2 cores shared with two other long jobs,
+load average 2.8-4.2, hence the ranges): 2 epochs (``--max-epochs 2``) on 10 random-action episodes; time per epoch
+(train pass + held-out loss) and, in brackets, per train segment (every train frame starts one; 90 % of the
+episodes train):
+
+    task             data              Vanilla DM                Vanilla + CaDM            oracle
+    halfcheetah      10 x 1000 steps   2.9-3.8 s (0.32-0.42 ms)  4.9-8.0 s (0.54-0.89 ms)  2.6-4.7 s (0.28-0.52 ms)
+    halfcheetah      10 x 300 steps    0.6 s (0.24 ms)           1.6 s (0.60 ms)           0.9 s (0.31 ms)
+    ant              10 x 500 steps    1.7 s (0.38 ms)           4.0 s (0.88 ms)           1.7 s (0.39 ms)
+    slim_humanoid    10 x 500 steps    2.1 s (0.47 ms)           5.0 s (1.11 ms)           2.1 s (0.46 ms)
+    pendulum         30 x 200 steps    2.2 s (0.41 ms)           5.3 s (0.98 ms)           2.3 s (0.43 ms)
+
+Collecting took 0.25-0.45 ms per step on halfcheetah, 0.7 ms on ant, 1.7 ms on slim_humanoid; evaluating one
+method on one seed's test data (3 regimes x 10 x 1000 steps, k = 1, 10, 20) about 10-20 s (extrapolated). The
+defaults (``DEFAULTS``) keep the slowest fit, Vanilla + CaDM at the epoch cap, within about 10 min (train
+segments x epochs x time per segment):
+
+    task                  train episodes  max epochs  Vanilla + CaDM at the cap            Vanilla DM / oracle
+    halfcheetah           40 x 1000       20          36,000 x 20 x 0.54-0.89 ms: 6.5-11 min  3.4-6.2 min
+    crippled_halfcheetah  40 x 1000       20          as halfcheetah (not measured)         as halfcheetah
+    ant                   30 x 1000       24          27,000 x 24 x 0.88 ms: 9.5 min        4.2 min
+    slim_humanoid         30 x 1000       18          27,000 x 18 x 1.11 ms: 9.0 min        3.8 min
+    pendulum              100 x 200       30          18,000 x 30 x 0.98 ms: 8.8 min        3.9 min
+
+with ``--patience 5`` (a fit stops earlier once its held-out loss stalls), 10 test episodes of the full length per
+regime and seed, K = M = 10, batches of 256 segments, Adam 1e-3. One task (3 methods x 3 seeds) then takes at most
+about 1 h 15 min here (halfcheetah at the slow end of the measured range; ant and slim_humanoid about 55 min at
+the cap); ``--stacked`` adds about as much as the oracle. Each seed rewrites the task's entry, so a run cut short
+keeps its finished seeds.
+
+Run (one process per task, each merges its own entry; up to about 1 h 15 min per MuJoCo task here)::
+
+    python benchmarks/prediction_error.py --tasks halfcheetah --seeds 0 1 2
+    python benchmarks/prediction_error.py --tasks ant --seeds 0 1 2
+
+``--quick`` is a smoke run (tiny models and data, all methods, < 1 min; not a result): without ``--out`` it writes
+to the temp directory, never to ``benchmarks/results``.
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import math
 import os
 import sys
+import tempfile
 import time
 
 import torch
@@ -29,135 +90,347 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _meta import run_metadata  # noqa: E402
 
-from torchrl_cadm.analysis import bin_errors, collect_transitions, episode_errors  # noqa: E402
-from torchrl_cadm.analysis.plots import close, plot_error_vs_parameter  # noqa: E402
-from torchrl_cadm.analysis.run import train_range  # noqa: E402
+from torchrl_cadm.analysis import bin_errors, collect_transitions, contexts_from_data, episode_errors  # noqa: E402
+from torchrl_cadm.analysis.contexts import ContextSamples  # noqa: E402
+from torchrl_cadm.analysis.plots import close, plot_error_grid  # noqa: E402
+from torchrl_cadm.analysis.projection import probe_physics  # noqa: E402
+from torchrl_cadm.analysis.run import finite_or_none, train_range  # noqa: E402
 from torchrl_cadm.envs import get_task  # noqa: E402
-from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder  # noqa: E402
+from torchrl_cadm.metadata import provenance  # noqa: E402
+from torchrl_cadm.modules import (  # noqa: E402
+    BackwardModel,
+    CaDMWorldModel,
+    ContextEncoder,
+    PhysicsContext,
+    StackedHistoryEncoder,
+)
 from torchrl_cadm.objectives import CaDMLoss  # noqa: E402
 from torchrl_cadm.training.fit import fit_model  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+TASKS = ("halfcheetah", "ant", "crippled_halfcheetah", "slim_humanoid", "pendulum")
 REGIMES = ("train", "moderate", "extreme")
-METHODS = ("vanilla_dm", "vanilla_cadm")
-#: (epochs, waves of train episodes) per task, sized for ~15 min on a shared 2-core CPU
-DEFAULTS = {"pendulum": (30, 3), "halfcheetah": (8, 1)}
-def build(method: str, task_name: str, history: int, hidden: tuple[int, ...]) -> CaDMLoss:
-    task = get_task(task_name)
+METHODS = ("vanilla_dm", "vanilla_cadm", "oracle_dm")
+LABELS = {"vanilla_dm": "Vanilla DM", "vanilla_cadm": "Vanilla + CaDM", "oracle_dm": "oracle (true physics)",
+          "stacked_dm": "Stacked DM"}  # fmt: skip
+#: methods with a context that is not the oracle's: placed between Vanilla DM (0) and the oracle (1)
+BETWEEN = ("vanilla_cadm", "stacked_dm")
+HORIZONS = (1, 10, 20)
+#: (train episodes, max epochs) per task: one fit at most ~10 min on the slow AVX2 machines (module docstring)
+DEFAULTS = {"halfcheetah": (40, 20), "crippled_halfcheetah": (40, 20), "ant": (30, 24), "slim_humanoid": (30, 18),
+            "pendulum": (100, 30)}  # fmt: skip
+QUICK = {"train_episodes": 10, "train_steps": 60, "test_episodes": 4, "test_steps": 40, "max_epochs": 3,
+         "patience": 1, "hidden": (32, 32), "encoder_hidden": (32, 16)}  # fmt: skip
+METRIC = ("open-loop k-step MSE of the mean prediction (k = 1: one-step), raw observation units, mean over state "
+          "dims and the start transitions of fresh random-action test episodes; 'train' = new episodes with "
+          "training-set physics; each model fit to its best held-out epoch (early stopping)")  # fmt: skip
+#: test-data seed of regime i for training seed s: TEST_SEED * (i + 1) + s (never a training seed)
+TEST_SEED = 10_000
+
+
+def build(method: str, task, *, history: int = 10, hidden=(200, 200, 200, 200), encoder_hidden=(256, 128, 64),
+          context_dim: int = 10, beta: float = 0.5) -> CaDMLoss:
+    """The loss module (and its models) of one method."""
     if method == "vanilla_dm":
         return CaDMLoss(CaDMWorldModel(task, hidden=hidden), mode="future")
-    forward = CaDMWorldModel(task, context_dim=10, hidden=hidden)
-    encoder = ContextEncoder(task.obs_dim, task.action_dim, history, context_dim=10,
+    if method == "oracle_dm":
+        oracle = PhysicsContext(task)
+        return CaDMLoss(CaDMWorldModel(task, context_dim=oracle.context_dim, hidden=hidden), oracle, mode="future")
+    if method == "stacked_dm":
+        encoder = StackedHistoryEncoder(task.obs_dim, task.action_dim, history)
+        forward = CaDMWorldModel(task, context_dim=encoder.context_dim, hidden=hidden)
+        encoder.share_action_normalizer(forward.action_normalizer)
+        return CaDMLoss(forward, encoder, mode="future")
+    if method != "vanilla_cadm":
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join((*METHODS, 'stacked_dm'))}")
+    forward = CaDMWorldModel(task, context_dim=context_dim, hidden=hidden)
+    encoder = ContextEncoder(task.obs_dim, task.action_dim, history, context_dim=context_dim, hidden=encoder_hidden,
                              action_normalizer=forward.action_normalizer)  # fmt: skip
-    return CaDMLoss(forward, encoder, BackwardModel.from_forward(forward), beta=0.5, mode="future_backward")
+    return CaDMLoss(forward, encoder, BackwardModel.from_forward(forward), beta=beta, mode="future_backward")
 
 
-def per_episode(data, model, encoder, regime: str) -> tuple[float, list[dict]]:
-    """Mean held-out one-step error of a regime and one row per episode (``traj_id``, ``error``, physics)."""
-    res = episode_errors(model, data, encoder, horizons=(1,), regime=regime)
-    rows = [{"traj_id": r.pop("episode"), "error": r.pop("error_k1"), **r} for r in res.rows()]
-    errors = res.error[1].double()
-    counts = res.count[1].double()
-    return float((errors * counts).sum() / counts.sum()), rows  # the mean over transitions, as before
+def spread(values) -> dict:
+    """``{"mean", "std", "n", "values"}`` over seeds: mean and sample std (``n - 1``; ``None`` below 2) of the ``n``
+    finite values (a position is ``nan`` for a seed whose oracle is no better than Vanilla DM).
+
+    Example:
+        >>> spread([1.0, 2.0, 3.0])
+        {'mean': 2.0, 'std': 1.0, 'n': 3, 'values': [1.0, 2.0, 3.0]}
+    """
+    v = [float(x) for x in values]
+    finite = [x for x in v if math.isfinite(x)]
+    mean = sum(finite) / len(finite) if finite else math.nan
+    std = math.sqrt(sum((x - mean) ** 2 for x in finite) / (len(finite) - 1)) if len(finite) > 1 else None
+    return {"mean": mean, "std": std, "n": len(finite), "values": v}
 
 
-def plot(task_name: str, episodes: dict, path: str) -> None:
-    """Error against mass per method (mean per mass value, training range shaded): the paper's Figure 4b."""
-    task = get_task(task_name)
-    curves = {}
-    for method, rows in episodes.items():
-        masses = torch.tensor([r["mass"] for r in rows]).reshape(len(rows), -1)[:, 0]
-        curves[method.replace("_", " ")] = bin_errors(masses, torch.tensor([r["error"] for r in rows]))
-    fig = plot_error_vs_parameter(curves, parameter="mass (multiplier)" if task_name != "pendulum" else "mass",
-                                  train_range=train_range(task, "mass"), title=f"{task_name}: held-out one-step "
-                                  "prediction error", path=path)  # fmt: skip
+def position_between(vanilla: float, oracle: float, method: float) -> float:
+    """Where ``method``'s error lies between Vanilla DM's (0) and the oracle's (1): ``(E_v - E_m) / (E_v - E_o)``.
+
+    Below 0: worse than Vanilla DM; above 1: better than the oracle. ``nan`` when the oracle is no better than
+    Vanilla DM (no gap to place it in).
+
+    Example:
+        >>> position_between(2.0, 1.0, 1.5), position_between(2.0, 1.0, 2.5), position_between(1.0, 1.0, 0.5)
+        (0.5, -0.5, nan)
+    """
+    gap = float(vanilla) - float(oracle)
+    return (float(vanilla) - float(method)) / gap if gap > 0 else math.nan
+
+
+def regime_errors(loss: CaDMLoss, data, regime: str, horizons=HORIZONS) -> tuple[dict, list[dict]]:
+    """``{"k<h>": mean error over the regime's start transitions}`` and one row per episode."""
+    res = episode_errors(loss.forward_model, data, loss.context_encoder, horizons=horizons, regime=regime)
+    means = {}
+    for h in horizons:
+        errors, counts = res.error[h].double(), res.count[h].double()
+        ok = counts > 0
+        means[f"k{h}"] = float((errors[ok] * counts[ok]).sum() / counts[ok].sum()) if ok.any() else math.nan
+    return means, res.rows()
+
+
+def probe(encoder, tests: dict, history: int, seed: int) -> dict:
+    """Linear-probe R^2 of every physics column from ``encoder``'s contexts (full histories only): pooled and per
+    regime."""
+    parts = [contexts_from_data(encoder, data, regime, min_history=history) for regime, data in tests.items()]
+    samples = ContextSamples.cat(parts)
+    out = {"all": probe_physics(samples, seed=seed)}
+    for regime in samples.regimes:
+        part = samples.of_regime(regime)
+        if part.episode.unique().numel() >= 2:
+            out[regime] = probe_physics(part, seed=seed)
+    return out
+
+
+def run_seed(task, seed: int, methods, cfg: dict) -> dict:
+    """Collect one seed's data, fit and evaluate every method, probe the contexts."""
+    t0 = time.time()
+    k = cfg["history_length"]
+    train = collect_transitions(task, "train", cfg["train_episodes"], steps=cfg["train_steps"], seed=seed,
+                                history_length=k)  # fmt: skip
+    tests = {regime: collect_transitions(task, regime, cfg["test_episodes"], steps=cfg["test_steps"],
+                                         seed=TEST_SEED * (i + 1) + seed, history_length=k, first_episode=10**6)
+             for i, regime in enumerate(REGIMES)}  # fmt: skip
+    collect_s = time.time() - t0
+    sizes = {"hidden": cfg["hidden"], "encoder_hidden": cfg["encoder_hidden"], "context_dim": cfg["context_dim"],
+             "history": k, "beta": cfg["beta"]}  # fmt: skip
+    out = {"seed": seed, "collect_s": round(collect_s, 1), "train_transitions": len(train),
+           "test_transitions": {r: len(d) for r, d in tests.items()}, "errors": {}, "fits": {}, "per_episode": {},
+           "probe_r2": {}}  # fmt: skip
+    for method in methods:
+        torch.manual_seed(seed)
+        loss = build(method, task, **sizes)
+        t1 = time.time()
+        fit = fit_model(loss, train, epochs=cfg["max_epochs"], batch_size=cfg["batch_size"], lr=cfg["lr"],
+                        valid_fraction=cfg["valid_fraction"], segment_length=cfg["segment_length"], seed=seed,
+                        patience=cfg["patience"])  # fmt: skip
+        fit_s = time.time() - t1
+        loss.eval()
+        epochs = len(fit.train_loss)
+        t2 = time.time()
+        errors, rows = {}, []
+        for regime, data in tests.items():
+            errors[regime], regime_rows = regime_errors(loss, data, regime)
+            rows += [dict(r, seed=seed) for r in regime_rows]
+        eval_s = time.time() - t2
+        out["errors"][method], out["per_episode"][method] = errors, rows
+        out["fits"][method] = {"epochs_run": epochs, "best_epoch": fit.best_epoch, "stopped_early": fit.stopped_early,
+                               "train_loss": fit.train_loss, "valid_loss": fit.valid_loss,
+                               "valid_mse_forward": fit.metrics.get("valid/mse_forward"),  # comparable across methods
+                               "num_train_segments": fit.num_train_segments,
+                               "num_valid_segments": fit.num_valid_segments,
+                               "num_valid_episodes": fit.num_valid_episodes, "steps_per_epoch": fit.steps_per_epoch,
+                               "fit_s": round(fit_s, 1), "epoch_s": round(fit_s / max(epochs, 1), 2),
+                               "eval_s": round(eval_s, 1)}  # fmt: skip
+        if method in BETWEEN:
+            out["probe_r2"][method] = probe(loss.context_encoder, tests, k, seed)
+        stop = f"stopped at epoch {epochs}" if fit.stopped_early else f"cap {epochs} epochs"
+        one = " / ".join(f"{errors[r]['k1']:.4g}" for r in REGIMES)
+        print(f"[{task.name} seed {seed}] {method}: {stop}, best epoch {fit.best_epoch} (held-out "
+              f"{fit.valid_loss[fit.best_epoch] if fit.best_epoch is not None else math.nan:.4g}), fit {fit_s:.0f} s "
+              f"({fit_s / max(epochs, 1):.1f} s/epoch), eval {eval_s:.0f} s; one-step train/moderate/extreme {one}",
+              flush=True)  # fmt: skip
+    torch.manual_seed(seed + 10_000)  # the random-init floor: CaDM's encoder, normalizers fitted, no training
+    untrained = build("vanilla_cadm", task, **sizes)
+    untrained.fit_normalizers(train)
+    out["probe_r2"]["random_init"] = probe(untrained.context_encoder, tests, k, seed)
+    return out
+
+
+def summarize(runs: list[dict], methods) -> dict:
+    """Errors, ratios to Vanilla DM, positions between Vanilla DM and the oracle and probe R^2 over seeds."""
+    keys = [f"k{h}" for h in HORIZONS]
+    errors = {m: {r: {k: spread([run["errors"][m][r][k] for run in runs]) for k in keys} for r in REGIMES}
+              for m in methods}  # fmt: skip
+    ratio = {m: {r: {k: spread([run["errors"][m][r][k] / run["errors"]["vanilla_dm"][r][k] for run in runs])
+                     for k in keys} for r in REGIMES}
+             for m in methods if m != "vanilla_dm"}  # fmt: skip
+    position = {}
+    if "oracle_dm" in methods:
+        for m in (m for m in methods if m in BETWEEN):
+            position[m] = {}
+            for r in REGIMES:
+                position[m][r] = {}
+                for k in keys:
+                    e = {x: [run["errors"][x][r][k] for run in runs] for x in ("vanilla_dm", "oracle_dm", m)}
+                    entry = spread([position_between(v, o, x) for v, o, x in zip(e["vanilla_dm"], e["oracle_dm"],
+                                                                                  e[m])])  # fmt: skip
+                    entry["of_means"] = position_between(*(sum(e[x]) / len(e[x]) for x in ("vanilla_dm", "oracle_dm",
+                                                                                              m)))  # fmt: skip
+                    position[m][r][k] = entry
+    probes = {}
+    for name, first in runs[0]["probe_r2"].items():
+        probes[name] = {where: {p: spread([run["probe_r2"][name][where].get(p, math.nan) for run in runs])
+                                for p in params} for where, params in first.items()}  # fmt: skip
+    return {"errors": errors, "ratio_to_vanilla": ratio, "position": position, "probe_r2": probes}
+
+
+def parameter_axis(task, name: str, rows: list[dict]):
+    """Per-episode x values of a parameter, its training span(s) and tick labels (``None`` for a scalar).
+
+    A vector 0/1 mask (CrippledHalfCheetah's ``crippled``) becomes a category: which actuators are crippled.
+    """
+    values = [r[name] for r in rows]
+    if not isinstance(values[0], list):
+        return torch.tensor(values, dtype=torch.float64), train_range(task, name), None
+
+    def category(mask) -> tuple:
+        return tuple(i for i, m in enumerate(mask) if m > 0.5)
+
+    train = {category(task.encode_parameter(name, v)) for c in task.regime_corners("train") for v in c[name]}
+    cats = sorted({category(v) for v in values} | train)
+    pos = {c: float(i) for i, c in enumerate(cats)}
+    spans = [(pos[c] - 0.45, pos[c] + 0.45) for c in sorted(train)]
+    ticks = {pos[c]: "+".join(map(str, c)) if c else "none" for c in cats}
+    return torch.tensor([pos[category(v)] for v in values], dtype=torch.float64), spans, ticks
+
+
+def plot(task, per_episode: dict, path: str, seeds) -> None:
+    """Error against each physics parameter (a row per k, a column per parameter, a line per method)."""
+    grid, spans, ticks = {}, {}, {}
+    for h in HORIZONS:
+        row = grid.setdefault(f"k = {h}", {})
+        for name in task.parameter_names:
+            row[name] = {}
+            for method, rows in per_episode.items():
+                x, spans[name], tick = parameter_axis(task, name, rows)
+                if tick:
+                    ticks[name] = tick
+                row[name][LABELS[method]] = bin_errors(x, torch.tensor([r[f"error_k{h}"] for r in rows]))
+    title = f"{task.name}: open-loop error per test episode, seed{'s' if len(seeds) > 1 else ''} " + ", ".join(
+        map(str, seeds))
+    fig = plot_error_grid(grid, train_ranges=spans, tick_labels=ticks, ylabel="MSE (raw units)", title=title,
+                          path=path)  # fmt: skip
     close(fig)
+
+
+def write_entry(path: str, task_name: str, entry: dict) -> None:
+    """Merge one task's entry into the JSON file under an exclusive lock (parallel tasks' entries are kept)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        f.seek(0)
+        text = f.read()
+        old = json.loads(text) if text.strip() else {}
+        result = {"metric": METRIC, "tasks": old.get("tasks", {})}
+        for other in result["tasks"].values():  # entries of the earlier script keep the description of their metric
+            if "what" not in other and "metric" in old:
+                other["what"] = old["metric"]
+        result["tasks"][task_name] = finite_or_none(entry)
+        result["mean_error"] = {name: t["mean_error"] for name, t in result["tasks"].items() if "mean_error" in t}
+        f.seek(0)
+        f.truncate()
+        json.dump(result, f, indent=1)
+        f.flush()
+
+
+def task_config(task, args) -> dict:
+    """The resolved sizes of one task's study (defaults per task, ``--quick`` overrides)."""
+    episodes, max_epochs = DEFAULTS[task.name]
+    cfg = {"train_episodes": args.train_episodes or episodes, "train_steps": args.train_steps or task.episode_length,
+           "test_episodes": args.test_episodes, "test_steps": args.test_steps or task.episode_length,
+           "max_epochs": args.max_epochs or max_epochs, "patience": args.patience, "hidden": list(args.hidden),
+           "encoder_hidden": list(args.encoder_hidden), "context_dim": args.context_dim,
+           "history_length": args.history, "segment_length": args.history, "beta": args.beta,
+           "batch_size": args.batch_size, "batch_unit": "segment", "lr": args.lr,
+           "valid_fraction": args.valid_fraction, "threads": args.threads, "horizons": list(HORIZONS),
+           "quick": args.quick}  # fmt: skip
+    if args.quick:
+        cfg.update({k: list(v) if isinstance(v, tuple) else v for k, v in QUICK.items()})
+        cfg["train_steps"] = min(QUICK["train_steps"], task.episode_length)
+        cfg["test_steps"] = min(QUICK["test_steps"], task.episode_length)
+    cfg["hidden"], cfg["encoder_hidden"] = tuple(cfg["hidden"]), tuple(cfg["encoder_hidden"])
+    return cfg
+
+
+def run_task(task_name: str, args, command, origin: dict) -> dict:
+    """All seeds of one task; writes its entry after every seed and its figure at the end."""
+    start = time.time()  # the task's wall time (a process may run several tasks)
+    task = get_task(task_name)
+    methods = (*METHODS, "stacked_dm") if args.stacked else METHODS
+    cfg = task_config(task, args)
+    figure = os.path.join(os.path.dirname(os.path.abspath(args.out)), f"prediction_error_{task_name}.png")
+    runs, entry = [], {}
+    print(f"[{task_name}] methods {', '.join(methods)}; seeds {args.seeds}; {cfg['train_episodes']} train episodes x "
+          f"{cfg['train_steps']} steps, max {cfg['max_epochs']} epochs, patience {cfg['patience']}", flush=True)
+    for i, seed in enumerate(args.seeds):
+        runs.append(run_seed(task, seed, methods, cfg))
+        summary = summarize(runs, methods)
+        meta = run_metadata(command, start)
+        meta.update(origin, provenance_at="start of the run (before any results were written)")
+        entry = {"what": METRIC, "methods": list(methods), "labels": {m: LABELS[m] for m in methods},
+                 "seeds": list(args.seeds[: i + 1]), "complete": i + 1 == len(args.seeds),
+                 "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
+                 "mean_error": {m: {r: summary["errors"][m][r]["k1"]["mean"] for r in REGIMES} for m in methods},
+                 **summary,
+                 "fits": {m: [run["fits"][m] for run in runs] for m in methods},
+                 "data": [{k: run[k] for k in ("seed", "collect_s", "train_transitions", "test_transitions")}
+                          for run in runs],
+                 "per_episode": {m: [row for run in runs for row in run["per_episode"][m]] for m in methods},
+                 "figure": os.path.basename(figure), "run_metadata": meta}  # fmt: skip
+        write_entry(args.out, task_name, entry)
+    plot(task, entry["per_episode"], figure, args.seeds)
+    ratio = {m: {r: round(v["k1"]["mean"], 3) for r, v in entry["ratio_to_vanilla"][m].items()}
+             for m in entry["ratio_to_vanilla"]}  # fmt: skip
+    print(f"[{task_name}] one-step ratio to Vanilla DM (seed mean): {ratio}", flush=True)
+    return entry
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="+", default=["pendulum", "halfcheetah"])
-    parser.add_argument("--epochs", type=int, default=None, help="default: 30 pendulum, 8 halfcheetah")
-    parser.add_argument("--train-envs", type=int, default=10)
-    parser.add_argument("--train-waves", type=int, default=None, help="default: 3 pendulum, 1 halfcheetah")
-    parser.add_argument("--test-envs", type=int, default=10)
-    parser.add_argument("--test-steps", type=int, default=200)
+    parser.add_argument("--tasks", nargs="+", default=["halfcheetah"], choices=TASKS)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--stacked", action="store_true", help="add Stacked DM")
+    parser.add_argument("--train-episodes", type=int, default=None, help="default per task (DEFAULTS)")
+    parser.add_argument("--train-steps", type=int, default=None, help="default: the task's episode length")
+    parser.add_argument("--test-episodes", type=int, default=10, help="per regime and seed")
+    parser.add_argument("--test-steps", type=int, default=None, help="default: the task's episode length")
+    parser.add_argument("--max-epochs", type=int, default=None, help="the cap of the early stop (default per task)")
+    parser.add_argument("--patience", type=int, default=5, help="epochs without a better held-out loss")
+    parser.add_argument("--valid-fraction", type=float, default=0.1, help="held-out share of the train episodes")
     parser.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200])
-    parser.add_argument("--history", type=int, default=10)
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--encoder-hidden", type=int, nargs="+", default=[256, 128, 64])
+    parser.add_argument("--context-dim", type=int, default=10)
+    parser.add_argument("--history", type=int, default=10, help="K = M")
+    parser.add_argument("--beta", type=float, default=0.5)
+    parser.add_argument("--batch-size", type=int, default=256, help="segments per batch")
+    parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1, help="1 is fastest on a shared, loaded 2-core box")
     parser.add_argument("--quick", action="store_true", help="tiny smoke run (not a result)")
-    parser.add_argument("--out", default=os.path.join(RESULTS, "prediction_error.json"))
+    parser.add_argument("--out", default=None, help="default benchmarks/results/prediction_error.json "
+                        "(with --quick: the temp directory)")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = (os.path.join(tempfile.gettempdir(), "prediction_error_quick.json") if args.quick
+                    else os.path.join(RESULTS, "prediction_error.json"))  # fmt: skip
     start = time.time()
+    origin = provenance()  # the code as it was at the start (results written later make the tree dirty)
     torch.set_num_threads(args.threads)
     command = sys.argv if argv is None else ["benchmarks/prediction_error.py", *argv]
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     for task_name in args.tasks:
-        entry = run_task(task_name, args)
-        entry["meta"] = run_metadata(command, start)
-        write_entry(args.out, task_name, entry)
-        print("wrote", task_name, "to", args.out, flush=True)
+        run_task(task_name, args, command, origin)
+        print("wrote", task_name, "to", args.out, f"({time.time() - start:.0f} s)", flush=True)
 
-
-METRIC = ("one-step MSE of the mean prediction, raw observation units, mean over state dims and held-out "
-          "transitions; 'train' = new episodes with training-set physics")  # fmt: skip
-
-
-def write_entry(path: str, task_name: str, entry: dict) -> None:
-    """Merge one task's results into the JSON file (other tasks' entries, e.g. from a parallel run, are kept)."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    result = {"metric": METRIC, "tasks": {}}
-    if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
-        result["tasks"] = old.get("tasks", {})
-    result["tasks"][task_name] = entry
-    result["mean_error"] = {name: t["mean_error"] for name, t in result["tasks"].items()}
-    with open(path, "w") as f:
-        json.dump(result, f, indent=1)
-
-
-def run_task(task_name: str, args) -> dict:
-    """Collect, fit both methods and evaluate them on one task; returns its JSON entry (and writes its plot)."""
-    task = get_task(task_name)
-    epochs, waves = DEFAULTS.get(task_name, (5, 1))
-    epochs = args.epochs if args.epochs is not None else epochs
-    waves = args.train_waves if args.train_waves is not None else waves
-    train_steps, test_steps, hidden = task.episode_length, args.test_steps, tuple(args.hidden)
-    if args.quick:
-        epochs, waves, train_steps, test_steps, hidden = 1, 1, min(100, train_steps), 50, (32, 32)
-    t0 = time.time()
-    train = collect_transitions(task_name, "train", args.train_envs * waves, steps=train_steps, num_envs=args.train_envs,
-                                seed=args.seed, history_length=args.history)  # fmt: skip
-    tests = {
-        regime: collect_transitions(task_name, regime, args.test_envs, steps=test_steps, seed=args.seed + 1000 + i,
-                                    history_length=args.history, first_episode=10**6)  # fmt: skip
-        for i, regime in enumerate(REGIMES)
-    }
-    config = {"epochs": epochs, "train_transitions": len(train), "train_episodes": args.train_envs * waves,
-              "test_transitions_per_regime": len(tests["train"]), "hidden": list(hidden),
-              "history_length": args.history, "segment_length": args.history, "batch_size": args.batch_size,
-              "threads": args.threads, "collect_s": round(time.time() - t0, 1)}  # fmt: skip
-    summary, episodes, fits = {}, {}, {}
-    for method in METHODS:
-        torch.manual_seed(args.seed)
-        loss = build(method, task_name, args.history, hidden)
-        t1 = time.time()
-        fit = fit_model(loss, train, epochs=epochs, batch_size=args.batch_size, segment_length=args.history,
-                        seed=args.seed)  # fmt: skip
-        fits[method] = {"train_loss": fit.train_loss, "valid_loss": fit.valid_loss, "fit_s": round(time.time() - t1, 1)}
-        summary[method], rows = {}, []
-        for regime, data in tests.items():
-            summary[method][regime], regime_rows = per_episode(data, loss.forward_model, loss.context_encoder, regime)
-            rows += regime_rows
-        episodes[method] = rows
-        print(task_name, method, {k: f"{v:.4g}" for k, v in summary[method].items()}, f"fit {fits[method]['fit_s']} s",
-              flush=True)  # fmt: skip
-    if not args.quick:
-        plot(task_name, episodes, os.path.join(os.path.dirname(args.out), f"prediction_error_{task_name}.png"))
-    return {"mean_error": summary, "config": config, "fit": fits, "per_episode": episodes}
 
 if __name__ == "__main__":
     main()

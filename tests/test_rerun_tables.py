@@ -1,20 +1,14 @@
 """The rerun driver's scheduling: dependencies first, a few at a time, finished runs skipped, failures reported."""
 
-import importlib.util
 import json
 import os
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from bench_loader import load_benchmark
 
 
 def _load():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("rerun_tables", ROOT / "benchmarks" / "rerun_tables.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("rerun_tables")
 
 
 def _writer(run_dir, fail=False):

@@ -4,7 +4,7 @@ when given a path.
 - :func:`plot_contexts`: context embeddings (one panel per embedding, e.g. PCA and t-SNE) coloured by a physics
   parameter, one marker per regime (the paper's Figure 5).
 - :func:`plot_error_vs_parameter`: binned error against a parameter per method / regime, training range shaded
-  (Figure 4b).
+  (Figure 4b); :func:`plot_error_grid`: the same in a grid of panels (a row per horizon, a column per parameter).
 - :func:`plot_rollout`: true against imagined trajectory, one panel per state dimension (Figure 6).
 """
 
@@ -102,21 +102,78 @@ def plot_error_vs_parameter(curves: Mapping[str, Mapping], *, parameter: str = "
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.6, 3.9))
-    if train_range is not None:
-        ax.axvspan(*train_range, color="tab:pink", alpha=0.25, label="training range")
-    for i, (label, b) in enumerate(curves.items()):
-        if not b["center"]:
-            continue
-        low = [min(s, 0.9 * m) for s, m in zip(b["std"], b["mean"])] if log_y else b["std"]  # stays above 0
-        ax.errorbar(b["center"], b["mean"], yerr=[low, b["std"]], marker=MARKERS[i % len(MARKERS)], capsize=2, ms=4,
-                    label=label)  # fmt: skip
-    if log_y:
-        ax.set_yscale("log")
+    _draw_errors(ax, curves, train_range, log_y)
     ax.set_xlabel(parameter)
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
     ax.legend(fontsize=8)
+    return _finish(fig, path)
+
+
+def _draw_errors(ax, curves: Mapping[str, Mapping], train_range, log_y: bool) -> None:
+    """One error-bar line per curve (colour and marker by position in ``curves``) over the shaded training range
+    (``(low, high)`` or a list of them)."""
+    spans = [] if train_range is None else [train_range]
+    if spans and isinstance(train_range[0], (list, tuple)):  # several spans
+        spans = list(train_range)
+    for j, span in enumerate(spans):
+        ax.axvspan(*span, color="tab:pink", alpha=0.25, label="training range" if j == 0 else None)
+    for i, (label, b) in enumerate(curves.items()):
+        if not b["center"]:
+            continue
+        low = [min(s, 0.9 * m) for s, m in zip(b["std"], b["mean"])] if log_y else b["std"]  # stays above 0
+        ax.errorbar(b["center"], b["mean"], yerr=[low, b["std"]], marker=MARKERS[i % len(MARKERS)], capsize=2, ms=4,
+                    color=f"C{i % 10}", label=label)  # fmt: skip
+    if log_y:
+        ax.set_yscale("log")
+
+
+def plot_error_grid(grid: Mapping[str, Mapping[str, Mapping[str, Mapping]]], *,
+                    train_ranges: Mapping[str, tuple | list | None] | None = None,
+                    tick_labels: Mapping[str, Mapping[float, str]] | None = None, ylabel: str = "MSE (raw units)",
+                    title: str = "", log_y: bool = True, path: str | None = None):
+    """Binned errors in a grid: one row per entry of ``grid`` (e.g. a horizon), one column per parameter, one line per
+    curve (e.g. method, same colour in every panel), the training range shaded in each panel.
+
+    Args:
+        grid: ``{row label: {parameter: {curve label: bin_errors output}}}``; every row has the same parameters.
+        train_ranges: ``{parameter: (low, high)}`` or a list of such spans per parameter, shaded.
+        tick_labels: ``{parameter: {x: label}}`` for a categorical axis (e.g. which actuator is crippled).
+        ylabel: the y label of every row (prefixed with the row label).
+        title: figure title.
+        log_y: logarithmic error axis.
+        path: save here when given.
+
+    Example:
+        >>> b = {"center": [0.5, 1.0], "mean": [0.3, 0.1], "std": [0.1, 0.0], "count": [2, 2]}
+        >>> fig = plot_error_grid({"k = 1": {"mass": {"A": b}, "damping": {"A": b}}, "k = 10": {"mass": {"A": b},
+        ...                        "damping": {"A": b}}}, train_ranges={"mass": (0.75, 1.25)})
+        >>> len(fig.axes), fig.axes[1].get_xlabel()
+        (4, 'damping')
+    """
+    plt = _pyplot()
+    rows = list(grid)
+    params = list(grid[rows[0]]) if rows else []
+    if not rows or not params:
+        raise ValueError("plot_error_grid needs at least one row and one parameter")
+    fig, axes = plt.subplots(len(rows), len(params), figsize=(max(4.6 * len(params), 6.4), 3.2 * len(rows)),
+                             squeeze=False)  # fmt: skip
+    for r, row in enumerate(rows):
+        for c, param in enumerate(params):
+            ax = axes[r][c]
+            _draw_errors(ax, grid[row][param], (train_ranges or {}).get(param), log_y)
+            ticks = (tick_labels or {}).get(param)
+            if ticks:
+                ax.set_xticks(list(ticks))
+                ax.set_xticklabels(list(ticks.values()), fontsize=8)
+            ax.set_xlabel(param)
+            if c == 0:
+                ax.set_ylabel(f"{row}: {ylabel}" if ylabel else row)
+            if r == 0 and c == 0:
+                ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
     return _finish(fig, path)
 
 
@@ -171,4 +228,4 @@ def close(fig) -> None:
     _pyplot().close(fig)
 
 
-__all__ = ["close", "plot_contexts", "plot_error_vs_parameter", "plot_rollout"]
+__all__ = ["close", "plot_contexts", "plot_error_grid", "plot_error_vs_parameter", "plot_rollout"]

@@ -1,0 +1,151 @@
+"""The prediction-error study (issue 12, section 1): ``fit_model``'s early stopping, the position of a method
+between Vanilla DM and the oracle, and ``benchmarks/prediction_error.py --quick`` end to end on Pendulum."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from bench_loader import load_benchmark
+from synthetic import DampedGainTask, damped_gain_data
+from torchrl_cadm.data.segments import SegmentIndex, episode_ids
+from torchrl_cadm.modules import BackwardModel, CaDMWorldModel, ContextEncoder
+from torchrl_cadm.objectives import CaDMLoss
+from torchrl_cadm.training.fit import evaluate_segments, fit_model
+
+K = M = 5
+TASK = DampedGainTask()
+SEED = 3
+
+
+def _study():
+    return load_benchmark("prediction_error")
+
+
+def _cadm_loss() -> CaDMLoss:
+    torch.manual_seed(0)
+    enc = ContextEncoder(TASK.obs_dim, TASK.action_dim, K, context_dim=4, hidden=(32, 16))
+    fwd = CaDMWorldModel(TASK, context_dim=4, hidden=(64, 64))
+    return CaDMLoss(fwd, enc, BackwardModel.from_forward(fwd), mode="future_backward", beta=0.5)
+
+
+@pytest.fixture(scope="module")
+def train_data():
+    # 20 episodes: 2 held out; a large learning rate on little data overfits within a few epochs
+    return damped_gain_data([0.4, 0.8, 1.2, 1.6], episodes_per_gain=5, episode_length=30, history_length=K, seed=0)
+
+
+def _held_out_loss(loss, data) -> float:
+    """The held-out prediction loss of ``loss`` now, on the split ``fit_model(seed=SEED)`` makes."""
+    index = SegmentIndex(episode_ids(data), M)
+    _, valid = index.split_by_episode(0.1, torch.Generator().manual_seed(SEED))
+    loss.eval()
+    return evaluate_segments(loss, data, index, valid)["prediction_loss"]
+
+
+def _fit(data, **kwargs):
+    loss = _cadm_loss()
+    kwargs = {"epochs": 60, "batch_size": 32, "lr": 2e-2, "segment_length": M, "seed": SEED, **kwargs}
+    return loss, fit_model(loss, data, **kwargs)
+
+
+def test_early_stopping_stops_and_restores_the_best_epoch(train_data):
+    loss, fit = _fit(train_data, patience=2)
+    assert fit.stopped_early and fit.best_epoch is not None
+    assert len(fit.valid_loss) == fit.best_epoch + 1 + 2 < 60  # stopped 2 epochs without a better held-out loss
+    assert fit.valid_loss[fit.best_epoch] == min(fit.valid_loss)
+    best, last = fit.valid_loss[fit.best_epoch], fit.valid_loss[-1]
+    assert last > best
+    now = _held_out_loss(loss, train_data)
+    assert now == pytest.approx(best, rel=1e-5)  # the restored parameters are the best epoch's
+    assert abs(now - last) > 1e-3 * best
+    assert fit.as_dict()["best_epoch"] == fit.best_epoch and fit.as_dict()["stopped_early"] is True
+
+
+def test_without_patience_nothing_changes(train_data):
+    _, stopped = _fit(train_data, patience=2)
+    n = len(stopped.valid_loss)
+    loss, plain = _fit(train_data, epochs=n)
+    # the same trajectory as the early-stopped fit (the stop reads the losses, it draws nothing)
+    assert plain.train_loss == stopped.train_loss and plain.valid_loss == stopped.valid_loss
+    assert plain.best_epoch is None and not plain.stopped_early
+    assert plain.as_dict()["best_epoch"] is None and plain.as_dict()["stopped_early"] is False
+    assert _held_out_loss(loss, train_data) == pytest.approx(plain.valid_loss[-1], rel=1e-5)  # last epoch's weights
+    # a patience that never runs out: every epoch runs, the same losses, the best epoch's parameters restored
+    loss, patient = _fit(train_data, epochs=n, patience=n)
+    assert patient.valid_loss == plain.valid_loss and not patient.stopped_early
+    assert _held_out_loss(loss, train_data) == pytest.approx(min(plain.valid_loss), rel=1e-5)
+
+
+def test_early_stopping_needs_held_out_episodes(train_data):
+    with pytest.raises(ValueError, match="valid_fraction=0"):
+        fit_model(_cadm_loss(), train_data, epochs=2, valid_fraction=0.0, segment_length=M, patience=2)
+    few = damped_gain_data([0.5, 1.5], episodes_per_gain=3, episode_length=20, history_length=K)  # 6 episodes
+    with pytest.raises(ValueError, match="collect at least 10 episodes"):
+        fit_model(_cadm_loss(), few, epochs=2, segment_length=M, patience=2)
+    with pytest.raises(ValueError, match="patience must be"):
+        fit_model(_cadm_loss(), train_data, epochs=2, segment_length=M, patience=0)
+    fit_model(_cadm_loss(), few, epochs=1, segment_length=M)  # without patience small data still fit
+
+
+def test_position_between_vanilla_and_oracle_on_known_numbers():
+    pe = _study()
+    assert pe.position_between(2.0, 1.0, 1.5) == 0.5
+    assert pe.position_between(2.0, 1.0, 2.0) == 0.0 and pe.position_between(2.0, 1.0, 1.0) == 1.0
+    assert pe.position_between(2.0, 1.0, 3.0) == -1.0  # worse than Vanilla DM
+    assert pe.position_between(2.0, 1.0, 0.5) == 1.5  # better than the oracle
+    assert math.isnan(pe.position_between(1.0, 1.5, 1.2))  # the oracle no better: no gap to place it in
+
+    def run(v, o, c):
+        errs = {m: {r: {f"k{h}": e for h in pe.HORIZONS} for r in pe.REGIMES}
+                for m, e in (("vanilla_dm", v), ("oracle_dm", o), ("vanilla_cadm", c))}
+        return {"errors": errs, "probe_r2": {"vanilla_cadm": {"all": {"mass": 0.5 + v / 10}}}}
+
+    s = pe.summarize([run(2.0, 1.0, 1.5), run(4.0, 2.0, 2.0)], pe.METHODS)
+    pos = s["position"]["vanilla_cadm"]["moderate"]["k10"]
+    assert pos["values"] == [0.5, 1.0] and pos["mean"] == pytest.approx(0.75)
+    assert pos["std"] == pytest.approx(math.sqrt(0.125))  # sample std over seeds
+    assert pos["of_means"] == pytest.approx((3.0 - 1.75) / (3.0 - 1.5))  # from the seed-mean errors
+    ratio = s["ratio_to_vanilla"]["vanilla_cadm"]["extreme"]["k1"]
+    assert ratio["values"] == [0.75, 0.5] and ratio["mean"] == pytest.approx(0.625)
+    assert ratio["std"] == pytest.approx(0.25 / math.sqrt(2))
+    assert "vanilla_dm" not in s["ratio_to_vanilla"] and "oracle_dm" not in s["position"]
+    assert s["probe_r2"]["vanilla_cadm"]["all"]["mass"]["mean"] == pytest.approx(0.8)
+    one = pe.spread([0.3])
+    assert one["mean"] == 0.3 and one["std"] is None and one["n"] == 1
+
+
+def test_quick_study_runs_end_to_end_on_pendulum(tmp_path):
+    pe = _study()
+    out = tmp_path / "prediction_error.json"
+    out.write_text(json.dumps({"tasks": {"other": {"mean_error": {"vanilla_dm": {"train": 1.0}}}}}))
+    pe.main(["--quick", "--tasks", "pendulum", "--seeds", "0", "1", "--stacked", "--out", str(out)])
+    result = json.loads(out.read_text())
+    assert set(result["tasks"]) == {"other", "pendulum"}  # merged, the other task's entry kept
+    entry = result["tasks"]["pendulum"]
+    methods = ["vanilla_dm", "vanilla_cadm", "oracle_dm", "stacked_dm"]
+    assert entry["methods"] == methods and entry["seeds"] == [0, 1] and entry["complete"] is True
+    for key in ("config", "errors", "ratio_to_vanilla", "position", "probe_r2", "fits", "per_episode", "run_metadata"):
+        assert key in entry, key
+    for m in methods:
+        for r in ("train", "moderate", "extreme"):
+            assert set(entry["errors"][m][r]) == {"k1", "k10", "k20"}
+            assert len(entry["errors"][m][r]["k20"]["values"]) == 2 and entry["errors"][m][r]["k1"]["mean"] > 0
+    assert set(entry["ratio_to_vanilla"]) == {"vanilla_cadm", "oracle_dm", "stacked_dm"}
+    assert entry["ratio_to_vanilla"]["vanilla_cadm"]["train"]["k1"]["std"] is not None  # two seeds: a spread
+    assert set(entry["position"]) == {"vanilla_cadm", "stacked_dm"}
+    assert set(entry["position"]["vanilla_cadm"]["extreme"]["k1"]) == {"mean", "std", "n", "values", "of_means"}
+    assert set(entry["probe_r2"]) == {"vanilla_cadm", "stacked_dm", "random_init"}
+    assert set(entry["probe_r2"]["vanilla_cadm"]["all"]) == {"mass", "length"}
+    for fit in entry["fits"]["vanilla_cadm"]:
+        assert {"epochs_run", "best_epoch", "stopped_early", "valid_loss", "fit_s", "epoch_s"} <= set(fit)
+        assert fit["epochs_run"] <= 3 and fit["valid_loss"][fit["best_epoch"]] == min(fit["valid_loss"])
+    meta = entry["run_metadata"]
+    assert {"command", "commit", "git_dirty", "date", "cpu_model", "wall_time_s"} <= set(meta)
+    assert entry["config"]["quick"] is True and entry["config"]["history_length"] == 10
+    one_step = entry["errors"]["vanilla_dm"]["train"]["k1"]["mean"]
+    assert result["mean_error"]["pendulum"]["vanilla_dm"]["train"] == one_step
+    rows = entry["per_episode"]["oracle_dm"]
+    assert {"seed", "regime", "mass", "length", "error_k1", "error_k20"} <= set(rows[0])
+    assert (tmp_path / entry["figure"]).stat().st_size > 10_000

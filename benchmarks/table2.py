@@ -27,7 +27,6 @@ import sys
 import time
 from collections import defaultdict
 
-import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)

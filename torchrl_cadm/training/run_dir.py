@@ -93,6 +93,16 @@ def write_json(path: str, obj) -> None:
     write_text_atomic(path, json.dumps(obj, indent=1, default=_json_default) + "\n")
 
 
+def read_json(path: str) -> dict | None:
+    """The JSON object in ``path``; ``None`` when it is missing, unreadable or not an object."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
 def _json_default(obj):
     if isinstance(obj, torch.Tensor):
         return obj.tolist()

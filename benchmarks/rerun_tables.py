@@ -11,7 +11,8 @@ script refuses a dirty tree unless ``--allow-dirty``, runs every missing run wit
 Table 1 runs are the seven model-based recipes at ``--preset``; Table 2 runs are ``recipes/ppo.py`` with the five
 model-free methods at ``--frames``, PPO + CaDM reading the encoder of the Table 1 ``cadm_vanilla`` run of the same
 task and seed (so that run goes first). Run against a git worktree of one fixed commit when other work goes on in
-the checkout meanwhile.
+the checkout meanwhile. The rewritten tables are tracked files: commit them (or ``git checkout`` them in the worktree)
+before the next call, which refuses a dirty tree.
 """
 
 from __future__ import annotations

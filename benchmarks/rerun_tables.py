@@ -96,14 +96,13 @@ def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str) -> 
             for method in methods:
                 name = table2.run_name(method, task, budget, seed)
                 run_dir = os.path.join(root, "table2", name)
-                cmd = [sys.executable, os.path.join(ROOT, "recipes", "ppo.py"), f"method={method}", f"env.task={task}",
-                       f"seed={seed}", f"collector.total_frames={budget}", f"run_dir={run_dir}", "progress=false",
-                       "threads=1"]
+                extra: list[str] = []
                 after: tuple[str, ...] = ()
                 if method == "ppo_cadm":
                     encoder_run = f"cadm_vanilla-{task}-{preset}-s{seed}"
-                    cmd.append(f"context.cadm_run_dir={os.path.join(root, 'table1', encoder_run)}")
+                    extra.append(f"context.cadm_run_dir={os.path.join(root, 'table1', encoder_run)}")
                     after = (encoder_run,)
+                cmd = table2.ppo_command(method, task, seed, budget, run_dir, extra)
                 jobs.append(Job(name, run_dir, cmd, method, after, group=1))
     return jobs
 

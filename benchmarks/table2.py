@@ -67,6 +67,13 @@ def _run(cmd: list[str], log: str) -> None:
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
+def ppo_command(method: str, task: str, seed: int, frames: int, run_dir: str, extra=()) -> list[str]:
+    """The ``recipes/ppo.py`` command line of one Table 2 run (one torch thread, no progress bar)."""
+    return [sys.executable, os.path.join(ROOT, "recipes", "ppo.py"), f"method={method}", f"env.task={task}",
+            f"seed={seed}", f"collector.total_frames={frames}", f"run_dir={run_dir}", "progress=false", "threads=1",
+            *extra]
+
+
 def cadm_encoder_run(task: str, seed: int, root: str) -> str:
     """A ``cadm_vanilla`` run (default config) on ``task`` with ``seed`` under ``root``; trained if missing."""
     path = os.path.join(root, f"cadm_vanilla-{task}-s{seed}")
@@ -101,13 +108,10 @@ def run_missing(methods, tasks, seeds, frames: dict, root: str, dest: str, overr
                 if method == "ppo_cadm":
                     extra.append(f"context.cadm_run_dir={cadm_dirs.get(task) or cadm_encoder_run(task, seed, root)}")
                 resume = os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
-                cmd = [sys.executable, os.path.join(ROOT, "recipes", "ppo.py")]
                 if resume:  # continue an interrupted run
-                    cmd += [f"resume={run_dir}", "progress=false"]
+                    cmd = [sys.executable, os.path.join(ROOT, "recipes", "ppo.py"), f"resume={run_dir}", "progress=false"]
                 else:
-                    cmd += [f"method={method}", f"env.task={task}", f"seed={seed}",
-                            f"collector.total_frames={budget}", f"run_dir={run_dir}", "progress=false",
-                            "threads=1", *extra, *overrides]
+                    cmd = ppo_command(method, task, seed, budget, run_dir, [*extra, *overrides])
                 _run(cmd, run_dir + ".log")
                 shutil.copyfile(os.path.join(run_dir, "results.json"), target)
 

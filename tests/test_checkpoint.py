@@ -17,18 +17,35 @@ from torchrl_cadm.training.checkpoint import (
 )
 
 
-class _Unpicklable:
-    def __reduce__(self):
-        raise RuntimeError("cannot pickle this")
-
-
-def test_failed_write_keeps_previous_checkpoint_and_leaves_no_temp_file(tmp_path):
+def test_failed_write_keeps_previous_checkpoint_and_leaves_no_temp_file(tmp_path, monkeypatch):
     path = tmp_path / "checkpoint.pt"
     save_checkpoint(path, {"iteration": 1})
-    with pytest.raises(RuntimeError, match="cannot pickle"):
-        save_checkpoint(path, {"iteration": 2, "bad": _Unpicklable()})
+
+    def half_write(obj, f):  # the process dies in the middle of writing
+        f.write(b"PK\x03\x04 half a file")
+        raise RuntimeError("killed mid-write")
+
+    monkeypatch.setattr(torch, "save", half_write)
+    with pytest.raises(RuntimeError, match="mid-write"):
+        save_checkpoint(path, {"iteration": 2})
+    monkeypatch.undo()
     assert load_checkpoint(path)["iteration"] == 1
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
+
+
+class _Opaque:
+    pass
+
+
+def test_save_refuses_what_the_safe_loader_could_not_read_and_names_the_entry(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"iteration": 1})
+    with pytest.raises(TypeError, match=r"state\['extra'\]\['history'\]\[1\] is a .*_Opaque"):
+        save_checkpoint(path, {"iteration": 2, "extra": {"history": [{"a": 1.0}, _Opaque()]}})
+    assert load_checkpoint(path)["iteration"] == 1  # nothing written
+    save_checkpoint(path, {"iteration": 3, "extra": {"ret": np.float64(2.5), "n": np.int64(4)}})
+    extra = load_checkpoint(path)["extra"]
+    assert extra == {"ret": 2.5, "n": 4} and type(extra["ret"]) is float and type(extra["n"]) is int
 
 
 def test_missing_checkpoint_names_the_path(tmp_path):

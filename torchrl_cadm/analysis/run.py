@@ -59,7 +59,7 @@ def load_run(run_dir: str, device: str = "cpu") -> LoadedRun:
             supported ones).
     """
     from torchrl_cadm.envs import get_task
-    from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_model_state
     from torchrl_cadm.training.methods import get_method
     from torchrl_cadm.training.run_dir import load_config
 
@@ -71,7 +71,7 @@ def load_run(run_dir: str, device: str = "cpu") -> LoadedRun:
         raise ValueError(f"cannot analyse method {cfg.get('method')!r}; supported methods: "
                          f"{', '.join(SUPPORTED_METHODS)}")  # fmt: skip
     try:
-        state = load_checkpoint(os.path.join(run_dir, CHECKPOINT_NAME), map_location=device)
+        state = load_model_state(os.path.join(run_dir, CHECKPOINT_NAME), map_location=device)
     except FileNotFoundError:
         raise ValueError(f"{run_dir!r} has no {CHECKPOINT_NAME}: the run has not finished an iteration") from None
     cfg = dict(cfg, device=str(device))

@@ -410,7 +410,7 @@ def load_cadm_encoder(run_dir: str, task_name: str | None = None, device: str | 
     if task_name is not None and cfg["task"] != task_name:
         raise ValueError(f"{run_dir!r} was trained on {cfg['task']!r}, not on {task_name!r}")
     parts = spec.build(spec, get_task(cfg["task"]), cfg)
-    state = ckpt.load_checkpoint(os.path.join(run_dir, ckpt.CHECKPOINT_NAME), device)
+    state = ckpt.load_model_state(os.path.join(run_dir, ckpt.CHECKPOINT_NAME), device)
     for name, module in parts.modules.items():
         module.load_state_dict(state["models"][name])
     return parts.encoder.to(device)

@@ -6,7 +6,7 @@ Example:
     'rs'
 """
 
-from torchrl_cadm.training.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_cadm.training.checkpoint import UnsafeCheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from torchrl_cadm.training.config import (
     DEFAULTS,
     PRESETS,
@@ -27,6 +27,7 @@ __all__ = [
     "FitResult",
     "MethodParts",
     "MethodSpec",
+    "UnsafeCheckpointError",
     "PRESETS",
     "collect",
     "evaluate",
@@ -34,6 +35,7 @@ __all__ = [
     "format_table",
     "get_method",
     "load_checkpoint",
+    "load_model_state",
     "make_eval_env",
     "method_names",
     "paper_departures",

@@ -13,8 +13,10 @@ no normalization, pre/post-processing, reward or planner around them) and, where
 speedup over TorchRL's stock ``CEMPlanner`` stepping a :class:`DynamicsModelEnv` over the same model
 (at ``B=1``, its stock use; particles ride in a feature dim of the observation). Timings interleave the
 variants: times are medians over rounds, ratios the medians of the per-round ratios. ``--compile`` adds
-``CEMPlanner(compile=True)`` (its compile time reported apart). One JSON line per config on stdout; ``--out``
-writes them with run metadata.
+``CEMPlanner(compile=True)`` (its compile time reported apart). ``--precisions fp32 bf16`` (or ``tf32`` on CUDA)
+times our planner at each precision in the same rounds (``precision_ms_per_plan``, ``precision_speedup``: fp32 time
+over that precision's, paired per round) and reports how far each precision's imagined returns of the same
+candidates are from fp32's. One JSON line per config on stdout; ``--out`` writes them with run metadata.
 
 Usage::
 
@@ -22,6 +24,7 @@ Usage::
     python benchmarks/planner_speed.py --quick --out ''     # fewer candidates, print only
     python benchmarks/planner_speed.py --device cuda
     python benchmarks/planner_speed.py --compile            # + CEMPlanner(compile=True)
+    python benchmarks/planner_speed.py --precisions fp32 bf16 --no-stock --out benchmarks/results/planner_precision.json
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from torchrl_cadm.envs import get_task  # noqa: E402
 from torchrl_cadm.modules import CaDMWorldModel  # noqa: E402
 from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv  # noqa: E402
 from torchrl_cadm.planners.rollout import particle_layout  # noqa: E402
+from torchrl_cadm.precision import PRECISIONS, precision_context  # noqa: E402
 
 CONFIGS = {
     "vanilla_cadm": dict(ensemble_size=1, probabilistic=False, particles=1),
@@ -131,6 +135,13 @@ def bench_config(name, spec, args, device):
         compiled = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k,
                               num_particles=p, warm_start=False, seed=0, compile=True)
         fns["compiled"] = lambda: compiled(td.clone())
+    by_precision = {}
+    for precision in args.precisions:
+        if precision != "fp32":
+            by_precision[precision] = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n,
+                                                 top_k=k, num_particles=p, warm_start=False, seed=0,
+                                                 precision=precision)
+            fns[f"ours_{precision}"] = (lambda pl: lambda: pl(td.clone()))(by_precision[precision])
     if not args.no_stock:
         # stock CEM at B=1 (its usual use), with ours and the floor at B=1 for the same work
         td1 = td[:1].clone()
@@ -178,11 +189,43 @@ def bench_config(name, spec, args, device):
         out.update({"compiled_ms_per_plan": round(1e3 * t["compiled"], 2),
                     "compiled_ratio_to_floor": paired_ratio(rounds, "compiled", "floor"),
                     "compile_s": compile_s["compiled"]})
+    if by_precision:
+        out["precision_ms_per_plan"] = {"fp32": out["ms_per_plan"],
+                                        **{q: round(1e3 * t[f"ours_{q}"], 2) for q in by_precision}}
+        out["precision_speedup"] = {q: paired_ratio(rounds, "ours", f"ours_{q}") for q in by_precision}
+        out["precision_return_error"] = {q: return_error(planner, q, td, gen) for q in by_precision}
     if "compiled_b1" in t:
         out.update({"compiled_ms_per_plan_b1": round(1e3 * t["compiled_b1"], 2),
                     "compiled_ratio_to_floor_b1": paired_ratio(rounds, "compiled_b1", "floor_b1"),
                     "compiled_speedup_vs_torchrl": paired_ratio(rounds, "stock_b1", "compiled_b1")})
     return out
+
+
+def return_error(planner, precision, td, gen) -> dict:
+    """How far the imagined returns of the same candidate sequences are at ``precision`` from fp32's: the median
+    absolute difference relative to the spread (std) of the candidates' fp32 returns, and the fraction of envs
+    whose best candidate is the same (deterministic mean predictions, so only the matmul precision differs)."""
+    b, n, h, a = td.batch_size[0], planner.num_candidates, planner.planning_horizon, planner.action_dim
+    actions = torch.rand(b, n, h, a, generator=gen).to(td.device) * 2 - 1
+    obs = td["observation"] if td["observation"].dim() == 2 else td["observation"][:, 0]
+    sample = planner.sample
+    planner.sample = False
+    try:
+        with torch.no_grad():
+            planner.planning(td.clone())  # leaves no state behind; checks the td
+            context = None
+            if planner.uses_context:
+                from torchrl_cadm.planners.rollout import member_context
+
+                context = member_context(td["context"], planner.ensemble_size, b)
+            ref = planner.returns(obs, planner.to_action(actions), context)
+            with precision_context(precision, td.device):
+                low = planner.returns(obs, planner.to_action(actions), context)
+    finally:
+        planner.sample = sample
+    rel = ((low - ref).abs() / ref.std(dim=1, keepdim=True).clamp_min(1e-12)).median().item()
+    same_best = (low.argmax(1) == ref.argmax(1)).float().mean().item()
+    return {"median_abs_diff_over_candidate_std": round(rel, 5), "same_best_candidate": round(same_best, 3)}
 
 
 def torch_no_grad(module, td):
@@ -205,6 +248,8 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--quick", action="store_true", help="50 candidates, 10 elites, 3 repeats")
     parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's stock CEMPlanner")
+    parser.add_argument("--precisions", nargs="+", default=["fp32"], choices=list(PRECISIONS),
+                        help="also time our planner at these precisions (fp32 is always the reference)")
     parser.add_argument("--compile", action="store_true",
                         help="also time CEMPlanner(compile=True) (torch.compile-d trajectory; compile time apart)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",

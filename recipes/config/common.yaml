@@ -28,6 +28,7 @@ protocol:
   eval_regimes: null            # paper [train, moderate, extreme]
   eval_seed: null               # fixed: the same evaluation episodes after every iteration
   max_episode_steps: null       # null: the task's episode length
+  fit_precision: null           # fp32 | bf16 | tf32 (CUDA): matmuls of the training steps; paper fp32
 
 model:
   hidden: null            # paper [200, 200, 200, 200]
@@ -48,6 +49,7 @@ planner:
   cem_iterations: null    # cem; paper 5
   alpha: null             # cem smoothing; paper 0.1
   compile: null           # true: torch.compile the imagined trajectory (speed only; each new shape compiles once)
+  precision: null         # fp32 | bf16 | tf32 (CUDA): matmuls of the imagined steps; paper fp32
 
 options: {}               # method-specific settings (a method's own config may fill this group)
 

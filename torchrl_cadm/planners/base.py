@@ -7,6 +7,7 @@ from tensordict import TensorDictBase
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_cadm.planners import model_api
+from torchrl_cadm.precision import check_precision, precision_context
 from torchrl_cadm.planners.rollout import check_propagation, imagined_returns, member_context, particle_layout
 
 __all__ = ["ShootingPlannerBase"]
@@ -33,6 +34,9 @@ class ShootingPlannerBase(MPCPlannerBase):
         compile: ``torch.compile`` the imagined trajectory (models with ``planning_step``, TS-inf): the
             per-op overhead of the horizon loop goes; every new (envs, candidates) shape compiles once (tens of
             seconds on a CPU), so it pays off in long runs. Needs a working C++ compiler on CPU.
+        precision: ``"fp32"`` (default), ``"bf16"`` (the model's matmuls under bf16 autocast; fast on GPUs and
+            AMX CPUs, many times slower on AVX2-only CPUs) or ``"tf32"`` (CUDA); states, returns, CEM statistics
+            and weights stay fp32 (:mod:`torchrl_cadm.precision`).
         is_init_key / step_count_key: episode-start flags (``is_init`` True or step count 0) reset
             the warm start of those envs.
         action_key: where the action is written.
@@ -40,7 +44,8 @@ class ShootingPlannerBase(MPCPlannerBase):
 
     def __init__(self, env, planning_horizon: int = 30, num_candidates: int = 200, *, num_particles: int = 1,
                  propagation: str = "ts_inf", sample: bool = True, seed: int | None = None,
-                 batch_invariant_noise: bool = False, compile: bool = False, is_init_key="is_init",
+                 batch_invariant_noise: bool = False, compile: bool = False, precision: str = "fp32",
+                 is_init_key="is_init",
                  step_count_key="step_count", action_key="action"):
         super().__init__(env, action_key=action_key)
         if planning_horizon < 1 or num_candidates < 1:
@@ -67,6 +72,7 @@ class ShootingPlannerBase(MPCPlannerBase):
         self.batch_invariant_noise = batch_invariant_noise
         self._plan_step = None  # set inside planning()
         self.compile = bool(compile)
+        self.precision = check_precision(precision, env.device)
         self.manual_seed(seed)
 
     # ------------------------------------------------------------------ RNG
@@ -126,10 +132,12 @@ class ShootingPlannerBase(MPCPlannerBase):
         if self.uses_context:
             ctx = td.get(self.context_key)
             context = member_context(ctx.reshape(batch, *ctx.shape[len(lead):]), self.ensemble_size, batch)
-        # the model's planning step, once per plan (context and weights are fixed over the plan's iterations)
+        # the model's planning step, once per plan (context and weights are fixed over the plan's iterations); its
+        # folded weights are computed in fp32, only the imagined steps run at the planner's precision
         self._plan_step = model_api.planning_step(self.model, context, sample=self.sample)
         try:
-            action = self.plan(obs, context, self._episode_start(td, batch))
+            with precision_context(self.precision, obs.device):
+                action = self.plan(obs, context, self._episode_start(td, batch))
         finally:
             self._plan_step = None
         return action.reshape(*lead, self.action_dim)

@@ -64,6 +64,7 @@ DEFAULTS: dict[str, Any] = {
         "eval_regimes": None,
         "eval_seed": None,  # fixed evaluation seed (the same episodes after every iteration)
         "max_episode_steps": None,  # None: the task's episode length
+        "fit_precision": None,  # fp32 | bf16 | tf32 (torchrl_cadm.precision)
     },
     "model": {
         "hidden": None,
@@ -84,6 +85,7 @@ DEFAULTS: dict[str, Any] = {
         "cem_iterations": None,
         "compile": None,  # torch.compile the imagined trajectory (speed only)
         "alpha": None,
+        "precision": None,  # fp32 | bf16 | tf32 (torchrl_cadm.precision)
     },
     # free-form, method-specific settings (e.g. GrBAL's inner learning rate); each method checks its own
     "options": {},
@@ -105,6 +107,7 @@ _PAPER = {
         "eval_regimes": ["train", "moderate", "extreme"],
         "eval_seed": 12345,
         "max_episode_steps": None,
+        "fit_precision": "fp32",
     },
     "model": {
         "hidden": [200, 200, 200, 200],
@@ -114,7 +117,8 @@ _PAPER = {
         "future_length": 10,
         "beta": 0.5,
     },
-    "planner": {"type": "auto", "horizon": 30, "elites": 50, "cem_iterations": 5, "alpha": 0.1, "compile": False},
+    "planner": {"type": "auto", "horizon": 30, "elites": 50, "cem_iterations": 5, "alpha": 0.1, "compile": False,
+                "precision": "fp32"},
 }
 
 # What ``cpu`` and ``tiny`` change relative to ``paper`` (everything else is the paper's value).
@@ -319,6 +323,13 @@ def validate_config(cfg: Mapping) -> None:
                                                f"({pl['candidates']})")
     _require(0.0 <= float(pl["alpha"]) < 1.0, f"planner.alpha must be in [0, 1), got {pl['alpha']!r}")
     _require(isinstance(pl["compile"], bool), f"planner.compile must be true or false, got {pl['compile']!r}")
+    from torchrl_cadm.precision import check_precision
+
+    for group, key in (("planner", "precision"), ("protocol", "fit_precision")):
+        try:
+            check_precision(cfg[group][key], cfg["device"])
+        except ValueError as err:
+            raise ValueError(f"{group}.{key}: {err}") from None
     _require(cfg["threads"] is None or (isinstance(cfg["threads"], int) and cfg["threads"] >= 1),
              f"threads must be null or an integer >= 1, got {cfg['threads']!r}")
     if cfg["logger"] in ("tensorboard", "wandb"):

@@ -55,6 +55,7 @@ from tensordict.utils import NestedKey
 
 from torchrl_cadm.data.buffer import HISTORY_KEYS, encoder_context, gather_segments
 from torchrl_cadm.data.segments import DONE_KEY, TRAJ_KEY, SegmentIndex, bootstrap_starts, episode_ids
+from torchrl_cadm.precision import check_precision, precision_context
 
 PREDICTION_TERMS = ("loss_forward", "loss_backward")
 #: What a batch of :func:`fit_model` holds (see the module docstring).
@@ -293,6 +294,7 @@ def fit_model(
     done_key: NestedKey = DONE_KEY,
     progress: bool = False,
     patience: int | None = None,
+    precision: str = "fp32",
 ) -> FitResult:
     """Fit ``loss_module`` on the transitions stored in ``buffer``.
 
@@ -323,6 +325,9 @@ def fit_model(
             prediction loss: stop when it has not improved for ``p`` epochs, ``epochs`` being the cap, and restore
             the parameters of the best epoch (``FitResult.best_epoch``, ``stopped_early``). Needs held-out
             episodes: a ``ValueError`` when ``valid_fraction`` is 0 or the split holds none out.
+        precision: the matmuls of the training steps: ``"fp32"`` (default), ``"bf16"`` (autocast; the weights,
+            gradients and Adam state stay fp32) or ``"tf32"`` (CUDA); see :mod:`torchrl_cadm.precision`. The
+            held-out losses are always computed in fp32.
 
     Returns:
         a :class:`FitResult` with per-epoch train and held-out losses and the steps per epoch.
@@ -344,6 +349,7 @@ def fit_model(
                              "holds no episode out: pass valid_fraction > 0 (e.g. 0.1), or patience=None")
     if segment_length is None:
         segment_length = getattr(getattr(buffer, "sampler", None), "segment_length", 10)
+    check_precision(precision, _device(loss_module))
     generator = None if seed is None else torch.Generator().manual_seed(seed)
     data = _all_data(buffer)
     if refit_normalizers:
@@ -391,9 +397,11 @@ def fit_model(
         loss_module.train()
         for ids in batches:
             batch = units.gather(ids if ensemble_size > 1 else ids[0])
-            out = loss_module(batch.to(device))
+            with precision_context(precision, device):
+                out = loss_module(batch.to(device))
+                total = _total_loss(out)
             optimizer.zero_grad(set_to_none=True)
-            _total_loss(out).backward()
+            total.backward()
             optimizer.step()
             out.set("prediction_loss", _prediction_loss(out))
             outs.append(out.detach())

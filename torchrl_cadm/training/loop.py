@@ -332,7 +332,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
             bar.phase("fit")
             fit = fit_model(parts.loss, buffer, epochs=p["epochs"], batch_size=p["batch_size"], optimizer=optimizer,
                             valid_fraction=float(p["valid_fraction"]), segment_length=m["future_length"],
-                            batch_unit=p["batch_unit"])
+                            batch_unit=p["batch_unit"], precision=p["fit_precision"])
             t2 = time.time()
             evaluation = None
             if eval_env is not None and (it % p["eval_every"] == 0 or it == p["iterations"] - 1):

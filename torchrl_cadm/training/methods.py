@@ -123,7 +123,8 @@ def build_planner(world_model: nn.Module, task, planner_cfg: Mapping, *, per_mem
 
     env = DynamicsModelEnv(world_model, task, per_member_context=per_member_context, device=device)
     common = dict(planning_horizon=planner_cfg["horizon"], num_candidates=planner_cfg["candidates"],
-                  num_particles=planner_cfg["particles"], compile=bool(planner_cfg.get("compile", False)))
+                  num_particles=planner_cfg["particles"], compile=bool(planner_cfg.get("compile", False)),
+                  precision=planner_cfg.get("precision") or "fp32")
     if planner_cfg["type"] == "rs":
         from torchrl_cadm.planners import RandomShootingPlanner
 

@@ -168,6 +168,20 @@ def test_presets_paper_protocol_values():
     assert vanilla["model"]["beta"] == 0.5 and vanilla["model"]["context_dim"] == 10
 
 
+def test_cpu_preset_on_mujoco_keeps_what_the_claim_rests_on():
+    """``cpu`` on 1000-step tasks scales data, fit, planner and evaluation, not the model, encoder, K, M or beta."""
+    paper = resolve_config({"task": "halfcheetah", "method": "cadm_vanilla", "preset": "paper"})
+    for task in ("halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid"):
+        cpu = resolve_config({"task": task, "method": "cadm_vanilla", "preset": "cpu"})
+        assert cpu["model"] == paper["model"], task
+        p = cpu["protocol"]
+        assert (p["iterations"], p["episodes_per_iteration"], p["eval_episodes_per_corner"], p["eval_every"]) == (
+            5, 2, 1, 2) and p["max_episode_steps"] is None, task
+        assert (cpu["planner"]["type"], cpu["planner"]["candidates"], cpu["planner"]["horizon"]) == ("cem", 100, 15)
+    classic = resolve_config({"task": "pendulum", "method": "cadm_vanilla", "preset": "cpu"})
+    assert classic["model"]["hidden"] == [64, 64, 64] and classic["protocol"]["iterations"] == 6
+
+
 def test_user_values_override_presets():
     cfg = resolve_config({"preset": "paper", "planner": {"candidates": 7, "elites": 3}, "model": {"hidden": [8]}})
     assert cfg["planner"]["candidates"] == 7 and cfg["model"]["hidden"] == [8]

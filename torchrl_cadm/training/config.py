@@ -155,6 +155,21 @@ _SCALED = {
 }
 
 
+# ``cpu`` on the MuJoCo / dm_control tasks (1000-step episodes), on top of ``_SCALED["cpu"]``: the largest protocol
+# whose one run (Vanilla DM, Vanilla + CaDM, oracle) fits about 40 minutes of one core of the slow AVX2 machines. It
+# keeps what the paper's claim rests on (the 4x200 model, the 256-128-64 encoder, K = M = 10, beta = 0.5, the
+# parameter sets, whole 1000-step episodes) and scales the data (5 iterations x 2 episodes), the fit, the planner
+# (the ``cpu`` CEM: 100 candidates, horizon 15, 3 iterations) and the evaluation (1 episode per corner, after
+# iterations 0, 2 and 4).
+_SCALED_LONG_EPISODES = {
+    "cpu": {
+        "protocol": {"iterations": 5, "episodes_per_iteration": 2, "num_envs": 2, "epochs": 20,
+                     "eval_episodes_per_corner": 1, "eval_every": 2},
+        "model": {"hidden": _PAPER["model"]["hidden"], "encoder_hidden": _PAPER["model"]["encoder_hidden"]},
+    },
+}
+
+
 def merge_config(base: dict, update: Mapping, *, skip_none: bool) -> dict:
     out = copy.deepcopy(base)
     for key, value in update.items():
@@ -205,6 +220,8 @@ def preset_values(preset: str, task: str, method: str) -> dict:
         scaled = copy.deepcopy(_SCALED[preset])
         per_member = scaled["planner"].pop("particles_per_member")
         values = merge_config(values, scaled, skip_none=False)
+        if not classic and preset in _SCALED_LONG_EPISODES:
+            values = merge_config(values, _SCALED_LONG_EPISODES[preset], skip_none=False)
     values["planner"]["particles"] = spec.ensemble_size * per_member if spec.probabilistic else 1
     values = merge_config(values, spec.config_defaults.get(preset, {}), skip_none=False)
     return values

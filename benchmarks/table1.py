@@ -21,8 +21,8 @@ protocol and, if not, how it departs from it.
 
 Trust rules (``benchmarks/_sections.py``): a section (one task under one protocol) is built only from runs of one
 commit with a clean tree, and names that commit; ``--allow-dirty`` / ``--allow-mixed-commits`` accept other runs
-and mark the section. The std is the sample std over seeds (ddof = 1), and each CaDM row gets a paired difference
-with its baseline over seeds (mean and 90 % bootstrap interval). Regenerating an unchanged table leaves the
+and mark the section. The std is the sample std over seeds (ddof = 1), and each CaDM row (and the oracle row) gets a
+paired difference with its baseline over seeds (mean and 90 % Student-t interval). Regenerating an unchanged table leaves the
 committed files unchanged.
 """
 
@@ -87,7 +87,9 @@ def protocol_name(run: dict) -> str:
 
 
 #: (CaDM row, its baseline row): each pair gets a paired difference over seeds
-PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"))
+#: paired differences below each task: the CaDM rows against their baselines, and the oracle (the true physics as
+#: the context, our row) against Vanilla DM: how much any context could add on that task
+PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"), ("Oracle DM (ours)", "Vanilla DM"))
 
 
 def load_runs(files: list[str]) -> list[tuple[str, dict]]:

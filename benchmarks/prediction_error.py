@@ -64,10 +64,16 @@ about 1 h 15 min here (halfcheetah at the slow end of the measured range; ant an
 the cap); ``--stacked`` adds about as much as the oracle. Each seed rewrites the task's entry, so a run cut short
 keeps its finished seeds.
 
-Run (one process per task, each merges its own entry; up to about 1 h 15 min per MuJoCo task here)::
+Every finished seed is also kept on its own (``prediction_error_runs/<task>-s<seed>.json`` beside ``--out``), and a
+task's entry is rebuilt from all its seed files of the same study config that come from the same commit with a
+clean tree (``seed_runs``; others are listed in ``not_merged``). So the seeds of one task can be spread over
+processes, or sessions, run from git worktrees of one commit.
+
+Run (one process per task, or per seed; each merges its own entry; up to about 1 h 15 min per MuJoCo task here)::
 
     python benchmarks/prediction_error.py --tasks halfcheetah --seeds 0 1 2
     python benchmarks/prediction_error.py --tasks ant --seeds 0 1 2
+    python benchmarks/prediction_error.py --tasks halfcheetah --seeds 2     # later, from the same commit: merged
 
 ``--quick`` is a smoke run (tiny models and data, all methods, < 1 min; not a result): without ``--out`` it writes
 to the temp directory, never to ``benchmarks/results``.
@@ -344,6 +350,43 @@ def write_entry(path: str, task_name: str, entry: dict) -> None:
         f.flush()
 
 
+def seed_file(runs_dir: str, task_name: str, seed: int) -> str:
+    return os.path.join(runs_dir, f"{task_name}-s{seed}.json")
+
+
+def write_seed(path: str, record: dict) -> None:
+    """One finished seed (its data, fits, errors and provenance), written atomically."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(record, f)  # NaN kept (Python's json reads it back), so a loaded seed equals the one run
+    os.replace(tmp, path)
+
+
+def mergeable_seeds(records: list[dict], origin: dict, methods, cfg: dict, own: set[int]) -> tuple[list, list]:
+    """The seed records one entry may combine, and the others with the reason.
+
+    A record joins when it has the same methods and study config and comes from the same commit with a clean tree
+    as this process (seeds run by other processes or sessions from a worktree of that commit); from a dirty tree
+    only this process's own seeds join (no two dirty trees are known to hold the same code).
+    """
+    config = json.loads(json.dumps(cfg))
+    keep, other = [], []
+    for rec in sorted(records, key=lambda r: r["seed"]):
+        if rec["methods"] != list(methods) or rec["config"] != config:
+            other.append({"seed": rec["seed"], "why": "another study config or method set"})
+        elif origin["git_dirty"] or rec["provenance"]["git_dirty"]:
+            if rec["seed"] in own and rec["provenance"] == origin:
+                keep.append(rec)
+            else:
+                other.append({"seed": rec["seed"], "why": "from a tree with uncommitted changes"})
+        elif rec["provenance"]["commit"] != origin["commit"]:
+            other.append({"seed": rec["seed"], "why": f"from commit {str(rec['provenance']['commit'])[:10]}"})
+        else:
+            keep.append(rec)
+    return keep, other
+
+
 def task_config(task, args) -> dict:
     """The resolved sizes of one task's study (defaults per task, ``--quick`` overrides)."""
     episodes, max_epochs = DEFAULTS[task.name]
@@ -370,17 +413,39 @@ def run_task(task_name: str, args, command, origin: dict) -> dict:
     methods = (*METHODS, "stacked_dm") if args.stacked else METHODS
     cfg = task_config(task, args)
     figure = os.path.join(os.path.dirname(os.path.abspath(args.out)), f"prediction_error_{task_name}.png")
-    runs, entry = [], {}
+    runs_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "prediction_error_runs")
+    entry = {}
     print(f"[{task_name}] methods {', '.join(methods)}; seeds {args.seeds}; {cfg['train_episodes']} train episodes x "
           f"{cfg['train_steps']} steps, max {cfg['max_epochs']} epochs, patience {cfg['patience']}", flush=True)
+    config = {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}
     for i, seed in enumerate(args.seeds):
-        runs.append(run_seed(task, seed, methods, cfg))
+        seed_start = time.time()
+        run = run_seed(task, seed, methods, cfg)
+        seed_meta = run_metadata(command, seed_start)
+        seed_meta.update(origin, provenance_at="start of the run (before any results were written)")
+        write_seed(seed_file(runs_dir, task_name, seed), {"task": task_name, "seed": seed, "methods": list(methods),
+                                                          "config": config, "provenance": origin,
+                                                          "metadata": seed_meta, "run": run})
+        records = []
+        for name in sorted(os.listdir(runs_dir)):
+            if name.startswith(f"{task_name}-s") and name.endswith(".json"):
+                with open(os.path.join(runs_dir, name)) as f:
+                    records.append(json.load(f))
+        kept, not_merged = mergeable_seeds(records, origin, methods, config, set(args.seeds[: i + 1]))
+        runs = [rec["run"] for rec in kept]
         summary = summarize(runs, methods)
         meta = run_metadata(command, start)
         meta.update(origin, provenance_at="start of the run (before any results were written)")
+        seeds = [rec["seed"] for rec in kept]
         entry = {"what": METRIC, "methods": list(methods), "labels": {m: LABELS[m] for m in methods},
-                 "seeds": list(args.seeds[: i + 1]), "complete": i + 1 == len(args.seeds),
-                 "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
+                 "seeds": seeds, "complete": set(args.seeds) <= set(seeds),
+                 "seed_runs": [{"seed": rec["seed"], "commit": rec["provenance"]["commit"],
+                                "date": rec["metadata"].get("date"), "wall_time_s": rec["metadata"]["wall_time_s"],
+                                "file": os.path.relpath(seed_file(runs_dir, task_name, rec["seed"]),
+                                                        os.path.dirname(os.path.abspath(args.out)))}
+                               for rec in kept],
+                 "not_merged": not_merged,
+                 "config": config,
                  "mean_error": {m: {r: summary["errors"][m][r]["k1"]["mean"] for r in REGIMES} for m in methods},
                  **summary,
                  "fits": {m: [run["fits"][m] for run in runs] for m in methods},
@@ -389,7 +454,7 @@ def run_task(task_name: str, args, command, origin: dict) -> dict:
                  "per_episode": {m: [row for run in runs for row in run["per_episode"][m]] for m in methods},
                  "figure": os.path.basename(figure), "run_metadata": meta}  # fmt: skip
         write_entry(args.out, task_name, entry)
-    plot(task, entry["per_episode"], figure, args.seeds)
+    plot(task, entry["per_episode"], figure, entry["seeds"])
     ratio = {m: {r: round(v["k1"]["mean"], 3) for r, v in entry["ratio_to_vanilla"][m].items()}
              for m in entry["ratio_to_vanilla"]}  # fmt: skip
     print(f"[{task_name}] one-step ratio to Vanilla DM (seed mean): {ratio}", flush=True)

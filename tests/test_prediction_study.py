@@ -116,16 +116,26 @@ def test_position_between_vanilla_and_oracle_on_known_numbers():
     assert one["mean"] == 0.3 and one["std"] is None and one["n"] == 1
 
 
-def test_quick_study_runs_end_to_end_on_pendulum(tmp_path):
+def test_quick_study_runs_end_to_end_on_pendulum(tmp_path, monkeypatch):
     pe = _study()
     out = tmp_path / "prediction_error.json"
     out.write_text(json.dumps({"tasks": {"other": {"mean_error": {"vanilla_dm": {"train": 1.0}}}}}))
-    pe.main(["--quick", "--tasks", "pendulum", "--seeds", "0", "1", "--stacked", "--out", str(out)])
+    # two processes (or sessions) of one clean commit, one seed each: the second entry holds both seeds
+    monkeypatch.setattr(pe, "provenance", lambda: {"commit": "c" * 40, "git_dirty": False})
+    stale = {"task": "pendulum", "seed": 7, "methods": [], "config": {}, "provenance": {"commit": "d" * 40,
+                                                                                          "git_dirty": False}}
+    (tmp_path / "prediction_error_runs").mkdir()
+    (tmp_path / "prediction_error_runs" / "pendulum-s7.json").write_text(json.dumps(stale))
+    pe.main(["--quick", "--tasks", "pendulum", "--seeds", "0", "--stacked", "--out", str(out)])
+    assert json.loads(out.read_text())["tasks"]["pendulum"]["seeds"] == [0]
+    pe.main(["--quick", "--tasks", "pendulum", "--seeds", "1", "--stacked", "--out", str(out)])
     result = json.loads(out.read_text())
     assert set(result["tasks"]) == {"other", "pendulum"}  # merged, the other task's entry kept
     entry = result["tasks"]["pendulum"]
     methods = ["vanilla_dm", "vanilla_cadm", "oracle_dm", "stacked_dm"]
     assert entry["methods"] == methods and entry["seeds"] == [0, 1] and entry["complete"] is True
+    assert [r["seed"] for r in entry["seed_runs"]] == [0, 1] and entry["seed_runs"][0]["commit"] == "c" * 40
+    assert entry["not_merged"] == [{"seed": 7, "why": "another study config or method set"}]
     for key in ("config", "errors", "ratio_to_vanilla", "position", "probe_r2", "fits", "per_episode", "run_metadata"):
         assert key in entry, key
     for m in methods:
@@ -149,3 +159,21 @@ def test_quick_study_runs_end_to_end_on_pendulum(tmp_path):
     rows = entry["per_episode"]["oracle_dm"]
     assert {"seed", "regime", "mass", "length", "error_k1", "error_k20"} <= set(rows[0])
     assert (tmp_path / entry["figure"]).stat().st_size > 10_000
+
+
+def test_seed_records_merge_only_from_one_clean_commit():
+    pe = _study()
+    clean = {"commit": "a" * 40, "git_dirty": False}
+    cfg, methods = {"x": 1}, ["vanilla_dm"]
+
+    def rec(seed, provenance, config=cfg):
+        return {"seed": seed, "methods": methods, "config": config, "provenance": provenance}
+
+    records = [rec(0, clean), rec(1, {"commit": "b" * 40, "git_dirty": False}), rec(2, {**clean, "git_dirty": True}),
+               rec(3, clean, {"x": 2})]
+    kept, other = pe.mergeable_seeds(records, clean, methods, cfg, own={0})
+    assert [r["seed"] for r in kept] == [0]
+    assert [o["seed"] for o in other] == [1, 2, 3] and "from commit bbbbbbbbbb" in other[0]["why"]
+    dirty = {**clean, "git_dirty": True}  # a dirty process keeps only its own seeds
+    kept, _ = pe.mergeable_seeds([rec(0, dirty), rec(2, dirty)], dirty, methods, cfg, own={2})
+    assert [r["seed"] for r in kept] == [2]

@@ -47,7 +47,7 @@ from torchrl.modules.planners import CEMPlanner as StockCEMPlanner  # noqa: E402
 from torchrl_cadm.envs import get_task  # noqa: E402
 from torchrl_cadm.modules import CaDMWorldModel  # noqa: E402
 from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv  # noqa: E402
-from torchrl_cadm.planners.rollout import particle_layout  # noqa: E402
+from torchrl_cadm.planners.rollout import member_context, particle_layout  # noqa: E402
 from torchrl_cadm.precision import PRECISIONS, precision_context  # noqa: E402
 
 CONFIGS = {
@@ -212,12 +212,7 @@ def return_error(planner, precision, td, gen) -> dict:
     planner.sample = False
     try:
         with torch.no_grad():
-            planner.planning(td.clone())  # leaves no state behind; checks the td
-            context = None
-            if planner.uses_context:
-                from torchrl_cadm.planners.rollout import member_context
-
-                context = member_context(td["context"], planner.ensemble_size, b)
+            context = member_context(td["context"], planner.ensemble_size, b) if planner.uses_context else None
             ref = planner.returns(obs, planner.to_action(actions), context)
             with precision_context(precision, td.device):
                 low = planner.returns(obs, planner.to_action(actions), context)

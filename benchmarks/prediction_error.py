@@ -350,6 +350,13 @@ def write_entry(path: str, task_name: str, entry: dict) -> None:
         f.flush()
 
 
+def _metadata(command, since: float, origin: dict) -> dict:
+    """Run metadata since ``since``, with the commit and tree state of the start (``origin``)."""
+    meta = run_metadata(command, since)
+    meta.update(origin, provenance_at="start of the run (before any results were written)")
+    return meta
+
+
 def seed_file(runs_dir: str, task_name: str, seed: int) -> str:
     return os.path.join(runs_dir, f"{task_name}-s{seed}.json")
 
@@ -421,8 +428,7 @@ def run_task(task_name: str, args, command, origin: dict) -> dict:
     for i, seed in enumerate(args.seeds):
         seed_start = time.time()
         run = run_seed(task, seed, methods, cfg)
-        seed_meta = run_metadata(command, seed_start)
-        seed_meta.update(origin, provenance_at="start of the run (before any results were written)")
+        seed_meta = _metadata(command, seed_start, origin)
         write_seed(seed_file(runs_dir, task_name, seed), {"task": task_name, "seed": seed, "methods": list(methods),
                                                           "config": config, "provenance": origin,
                                                           "metadata": seed_meta, "run": run})
@@ -434,8 +440,7 @@ def run_task(task_name: str, args, command, origin: dict) -> dict:
         kept, not_merged = mergeable_seeds(records, origin, methods, config, set(args.seeds[: i + 1]))
         runs = [rec["run"] for rec in kept]
         summary = summarize(runs, methods)
-        meta = run_metadata(command, start)
-        meta.update(origin, provenance_at="start of the run (before any results were written)")
+        meta = _metadata(command, start, origin)
         seeds = [rec["seed"] for rec in kept]
         entry = {"what": METRIC, "methods": list(methods), "labels": {m: LABELS[m] for m in methods},
                  "seeds": seeds, "complete": set(args.seeds) <= set(seeds),

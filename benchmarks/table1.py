@@ -86,7 +86,6 @@ def protocol_name(run: dict) -> str:
     return " + ".join([run["preset"], *extra])
 
 
-#: (CaDM row, its baseline row): each pair gets a paired difference over seeds
 #: paired differences below each task: the CaDM rows against their baselines, and the oracle (the true physics as
 #: the context, our row) against Vanilla DM: how much any context could add on that task
 PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"), ("Oracle DM (ours)", "Vanilla DM"))

@@ -85,7 +85,5 @@ def precision_context(precision: str, device: str | torch.device):
         return contextlib.nullcontext()
     if precision == "bf16":
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-    if precision == "tf32":
-        check_precision(precision, device)
-        return _tf32()
-    raise ValueError(f"unknown precision {precision!r}; valid precisions: {', '.join(PRECISIONS)}")
+    check_precision(precision, device)  # raises for unknown names and for tf32 off CUDA
+    return _tf32()

@@ -7,6 +7,8 @@ script refuses a dirty tree unless ``--allow-dirty``, runs every missing run wit
 
     python benchmarks/rerun_tables.py --jobs 2                      # Table 1 (cartpole, pendulum) + Table 2 (pendulum)
     python benchmarks/rerun_tables.py --jobs 2 --table2-tasks none --table1-seeds 0,1,2,3,4
+    python benchmarks/rerun_tables.py --device cuda --preset paper --table1-tasks halfcheetah \
+        --table1-methods vanilla_dm,cadm_vanilla,oracle_dm,pets,cadm_pets --table2-tasks none   # on a GPU
 
 Table 1 runs are the seven model-based recipes at ``--preset``; Table 2 runs are ``recipes/ppo.py`` with the five
 model-free methods at ``--frames``, PPO + CaDM reading the encoder of the Table 1 ``cadm_vanilla`` run of the same
@@ -34,6 +36,7 @@ import table2  # noqa: E402
 
 from torchrl_cadm.metadata import provenance, run_metadata  # noqa: E402
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS  # noqa: E402
+from torchrl_cadm.training.config import check_device  # noqa: E402
 
 #: rough relative cost of a run, so that long runs start first and the last ones running are short
 _COST = {"ppo_ep": 9, "ppo_pc": 8, "stacked_ppo": 7, "ppo": 6, "ppo_cadm": 6, "cadm_pets": 5, "pets": 4,
@@ -76,19 +79,19 @@ class Job:
                                      env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
-def table1_jobs(methods, tasks, seeds, preset: str, root: str) -> list[Job]:
+def table1_jobs(methods, tasks, seeds, preset: str, root: str, device: str = "cpu") -> list[Job]:
     jobs = []
     for task in tasks:
         for seed in seeds:
             for method in methods:
                 run_dir = os.path.join(root, "table1", f"{method}-{task}-{preset}-s{seed}")
                 cmd = [sys.executable, os.path.join(ROOT, "recipes", f"{method}.py"), f"task={task}", f"seed={seed}",
-                       f"preset={preset}", "progress=false", "threads=1", f"run_dir={run_dir}"]
+                       f"preset={preset}", f"device={device}", "progress=false", "threads=1", f"run_dir={run_dir}"]
                 jobs.append(Job(os.path.basename(run_dir), run_dir, cmd, method))
     return jobs
 
 
-def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str) -> list[Job]:
+def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str, device: str = "cpu") -> list[Job]:
     jobs = []
     for task in tasks:
         budget = frames.get(task) or table2.paper_total_frames(task)
@@ -96,7 +99,7 @@ def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str) -> 
             for method in methods:
                 name = table2.run_name(method, task, budget, seed)
                 run_dir = os.path.join(root, "table2", name)
-                extra: list[str] = []
+                extra = [f"device={device}"]
                 after: tuple[str, ...] = ()
                 if method == "ppo_cadm":
                     encoder_run = f"cadm_vanilla-{task}-{preset}-s{seed}"
@@ -189,17 +192,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table2-seeds", default="0,1,2")
     parser.add_argument("--frames", default="pendulum=1000000,cartpole=500000", help="Table 2 budgets per task")
     parser.add_argument("--root", default=os.path.join(HERE, "results", "tmp", "rerun"), help="run directories")
+    parser.add_argument("--device", default="cpu", help="torch device of every run's networks, e.g. cuda (the "
+                        "simulators stay on the CPU)")
     parser.add_argument("--allow-dirty", action="store_true", help="run from a tree with uncommitted changes")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         raise SystemExit(f"--jobs must be >= 1, got {args.jobs}")
+    try:
+        check_device(args.device)
+    except ValueError as err:
+        raise SystemExit(f"--device: {err}") from None
     if _git_dirty() and not args.allow_dirty:
         raise SystemExit("the tree has uncommitted changes: the tables would refuse these runs; commit first (or run "
                          "from a git worktree of a commit), or pass --allow-dirty")
     root = os.path.abspath(args.root)
-    t1 = table1_jobs(_csv(args.table1_methods), _csv(args.table1_tasks), _csv(args.table1_seeds), args.preset, root)
+    t1 = table1_jobs(_csv(args.table1_methods), _csv(args.table1_tasks), _csv(args.table1_seeds), args.preset, root,
+                     args.device)
     t2 = table2_jobs(_csv(args.table2_methods), _csv(args.table2_tasks), _csv(args.table2_seeds),
-                     table2._pairs(args.frames, int), args.preset, root)
+                     table2._pairs(args.frames, int), args.preset, root, args.device)
     failed = run_all(t1 + t2, args.jobs, commit=provenance()["commit"])
     kept1 = table1.copy_results([os.path.join(j.run_dir, "results.json") for j in t1 if j.finished()],
                                 table1.DEFAULT_RUNS)

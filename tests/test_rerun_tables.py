@@ -53,3 +53,15 @@ def test_run_dirs_of_another_commit_are_refused(tmp_path):
     with pytest.raises(SystemExit, match="another commit"):
         rt.run_all([job], workers=1, commit="bbb")
     assert rt.run_all([job], workers=1, commit="aaa") == []  # the same commit: skipped as complete
+
+
+def test_the_device_reaches_every_run_and_a_bad_one_stops_before_any(tmp_path):
+    import pytest
+
+    rt = _load()
+    t1 = rt.table1_jobs(["cadm_vanilla"], ["halfcheetah"], ["0"], "paper", str(tmp_path), device="cuda:1")
+    t2 = rt.table2_jobs(["ppo_cadm"], ["pendulum"], ["0"], {"pendulum": 1000}, "paper", str(tmp_path), device="cuda:1")
+    assert all("device=cuda:1" in job.cmd for job in t1 + t2)
+    with pytest.raises(SystemExit, match="--device: device 'gpu' is not a torch device"):
+        rt.main(["--device", "gpu", "--allow-dirty", "--root", str(tmp_path)])
+    assert not os.listdir(tmp_path)  # nothing launched

@@ -73,7 +73,9 @@ def run_metadata(argv: Sequence[str], start_time: float, origin: Mapping | None 
 
     Returns:
         a JSON-serializable dict with keys ``command``, ``commit``, ``git_dirty``, ``date`` (UTC, ISO 8601),
-        ``platform``, ``cpu_count``, ``cpu_model``, ``cpu_vector_extensions`` (see :func:`cpu_info`), ``torch_version``, ``torch_threads``, ``python_version`` and ``wall_time_s``.
+        ``platform``, ``cpu_count``, ``cpu_model``, ``cpu_vector_extensions`` (see :func:`cpu_info`), ``gpu`` (the
+        name of CUDA device 0, ``None`` without CUDA), ``torch_version``, ``torch_threads``, ``python_version`` and
+        ``wall_time_s``.
 
     Example:
         >>> import sys, time
@@ -89,6 +91,7 @@ def run_metadata(argv: Sequence[str], start_time: float, origin: Mapping | None 
         "platform": platform.platform(),
         "cpu_count": os.cpu_count(),
         **cpu_info(),
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "torch_version": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "python_version": platform.python_version(),

@@ -11,6 +11,7 @@ spread" on a regime when the mean absolute paired difference is below the sample
 
     python benchmarks/precision_effect.py RUN_DIR [RUN_DIR ...] --precisions fp32 bf16 \\
         --out benchmarks/results/precision_effect_pendulum.json
+    python benchmarks/precision_effect.py RUN_DIR ... --max-steps 200   # 1000-step tasks where bf16 is slow
 
 The planner's precision only changes the matmuls of the imagined steps (:mod:`torchrl_cadm.precision`); the same
 planner seed draws the same candidates, so a difference comes from the ranking of candidates changing.
@@ -40,7 +41,7 @@ from torchrl_cadm.training.loop import set_episode_length  # noqa: E402
 from torchrl_cadm.training.run_dir import RESULTS_NAME  # noqa: E402
 
 
-def evaluate_run(run_dir: str, precisions, device: str, rng_seed: int = 0) -> dict:
+def evaluate_run(run_dir: str, precisions, device: str, rng_seed: int = 0, max_steps: int | None = None) -> dict:
     run = load_run(run_dir, device)
     cfg, p = run.cfg, run.cfg["protocol"]
     planners = [m for m in run.parts.policy.modules() if isinstance(m, ShootingPlannerBase)]
@@ -51,15 +52,18 @@ def evaluate_run(run_dir: str, precisions, device: str, rng_seed: int = 0) -> di
     env, layout = make_eval_env(run.task, p["eval_regimes"], p["eval_episodes_per_corner"],
                                 history_length=cfg["model"]["history_length"], device=device)
     steps = episode_length(cfg)
+    truncated = max_steps is not None and max_steps < steps
+    if truncated:
+        steps = max_steps
     set_episode_length(env, steps)
     out = {"run_dir": run_dir, "method": cfg["method"], "task": cfg["task"], "seed": cfg["seed"],
-           "checkpoint_iteration": run.iteration, "returns": {}, "wall_s": {}}
+           "checkpoint_iteration": run.iteration, "episode_steps": steps, "returns": {}, "wall_s": {}}
     with open(os.path.join(run_dir, RESULTS_NAME)) as f:
         recorded = json.load(f)
     out["run_commit"] = recorded["metadata"].get("commit")
     # what the run itself measured with these weights (fp32, its planner RNG in another state: not the same draws)
     last = next((it for it in recorded["iterations"] if it["iteration"] == run.iteration and it.get("eval")), None)
-    if last is not None:
+    if last is not None and not truncated:  # the run's returns are over whole episodes
         out["run_recorded_returns"] = {regime: round(r["mean"], 3) for regime, r in last["eval"].items()}
     # (name, precision, planner RNG seed): every precision with the same candidate draws, and fp32 once more with
     # other draws, the planner's own sampling noise that a precision effect is to be compared with
@@ -112,14 +116,19 @@ def main(argv=None):
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=list(PRECISIONS))
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="evaluate the first N steps of each episode (default: whole episodes); the paired "
+                             "comparison stays exact, the returns are no longer the table's")
     parser.add_argument("--out", default="", help="results JSON ('' prints only)")
     args = parser.parse_args(argv)
+    if args.max_steps is not None and args.max_steps < 1:
+        parser.error(f"--max-steps must be >= 1, got {args.max_steps}")
     if "fp32" not in args.precisions:
         args.precisions = ["fp32", *args.precisions]
     torch.set_num_threads(args.threads)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # the slow-bf16 warning: measuring it is the point here
-        runs = [evaluate_run(d, args.precisions, args.device) for d in args.run_dirs]
+        runs = [evaluate_run(d, args.precisions, args.device, max_steps=args.max_steps) for d in args.run_dirs]
     result = {"runs": runs, "summary": compare(runs, args.precisions)}
     print(json.dumps(result["summary"], indent=1))
     if args.out:

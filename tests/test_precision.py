@@ -110,3 +110,24 @@ def test_bf16_warns_once_on_cpus_without_native_bf16(monkeypatch):
         check_precision("bf16", "cpu")  # AMX: no warning
         check_precision("fp32", "cpu")
     precision_mod._warn_slow_bf16.cache_clear()
+
+
+def test_precision_effect_evaluates_truncated_episodes_on_request(tmp_path):
+    from bench_loader import load_benchmark
+
+    from torchrl_cadm.training import train
+
+    run_dir = tmp_path / "run"
+    train({"task": "pendulum", "method": "cadm_vanilla", "preset": "tiny", "progress": False, "threads": 1,
+           "logger": "none", "run_dir": str(run_dir), "protocol": {"iterations": 1}}, verbose=False)
+    effect = load_benchmark("precision_effect")
+    whole = effect.main([str(run_dir), "--precisions", "fp32"])["runs"][0]
+    short = effect.main([str(run_dir), "--precisions", "fp32", "--max-steps", "7"])["runs"][0]
+    again = effect.main([str(run_dir), "--precisions", "fp32", "--max-steps", "7"])["runs"][0]
+    assert short["episode_steps"] == 7 and whole["episode_steps"] > 7
+    assert "run_recorded_returns" in whole and "run_recorded_returns" not in short  # whole episodes only
+    assert short["returns"] == again["returns"]  # the same draws: a paired comparison
+    for regime, value in short["returns"]["fp32"].items():  # rewards are <= 0: fewer steps, a smaller cost
+        assert value > whole["returns"]["fp32"][regime], regime
+    with pytest.raises(SystemExit):
+        effect.main([str(run_dir), "--max-steps", "0"])

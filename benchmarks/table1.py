@@ -122,7 +122,8 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
     (:func:`_sections.check_section`); ``allow_dirty`` / ``allow_mixed`` accept such sections and mark them.
     A cell's ``std`` is the sample standard deviation over seeds (ddof = 1).
     """
-    groups: dict = defaultdict(lambda: {"runs": [], "departures": set(), "values": defaultdict(dict)})
+    groups: dict = defaultdict(lambda: {"runs": [], "departures": set(), "values": defaultdict(dict),
+                                        "task_departures": defaultdict(lambda: defaultdict(set))})
     for path, run in load_runs(files):
         group = groups[protocol_name(run)]
         commit, dirty = run_provenance(run)
@@ -131,6 +132,7 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
                               "iterations": len(run["iterations"]), "commit": commit, "dirty": dirty,
                               "wall_time_s": run["metadata"]["wall_time_s"]})
         group["departures"].update(run.get("protocol_departures", []))
+        group["task_departures"][run["task"]][run["method_label"]].update(run.get("protocol_departures", []))
         entry = run["summary"][select]
         for regime, value in entry["returns"].items():
             group["values"][(run["task"], run["method_label"], regime)][run["seed"]] = value["mean"]
@@ -139,8 +141,17 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
         built = build_tables(protocol, group["runs"], group["values"], TABLE1, PAIRS, REGIMES,
                              allow_dirty=allow_dirty, allow_mixed=allow_mixed)
         out[protocol] = {"runs": group["runs"], "departures": sorted(group["departures"]),
+                         "task_departures": {task: _split_departures(by_label)
+                                             for task, by_label in sorted(group["task_departures"].items())},
                          "paper_protocol": not group["departures"], **built}
     return out
+
+
+def _split_departures(by_label: dict) -> dict:
+    """``{"common": [...], "by_method": {label: [...]}}``: what every method of a task departs in, and the rest."""
+    common = set.intersection(*by_label.values())
+    return {"common": sorted(common),
+            "by_method": {label: sorted(deps - common) for label, deps in sorted(by_label.items()) if deps - common}}
 
 
 def to_markdown(tables: dict) -> str:
@@ -160,11 +171,12 @@ def _markdown_part(table: dict) -> list[str]:
         if group["paper_protocol"]:
             lines.append("Protocol: the paper's (20 iterations x 10 episodes, 10 evaluation episodes per corner).")
         else:
-            lines.append("Protocol: **not the paper's**; it departs in: " + "; ".join(group["departures"]) + ".")
+            lines.append("Protocol: **not the paper's**; its departures are listed under each task (the preset's "
+                         "values differ between the classic tasks and the 1000-step ones).")
         for task, rows in sorted(group["cells"].items()):
             head, tail = section_markdown(group["sections"][task], group["differences"].get(task), REGIMES)
-            lines += ["", f"### {task}", "", *head, "| method | " + " | ".join(REGIMES) + " |",
-                      "|---|" + "---|" * len(REGIMES)]
+            lines += ["", f"### {task}", "", *_departure_lines(group["task_departures"].get(task)), *head,
+                      "| method | " + " | ".join(REGIMES) + " |", "|---|" + "---|" * len(REGIMES)]
             # every Table 1 row (those without runs show the paper's value only), then any other method
             labels = [*ROW_ORDER, *sorted(set(rows) - set(ROW_ORDER))]
             for label in labels:
@@ -181,6 +193,14 @@ def _markdown_part(table: dict) -> list[str]:
             lines += tail
         lines.append("")
     return lines
+
+
+def _departure_lines(departures: dict | None) -> list[str]:
+    if not departures or not (departures["common"] or departures["by_method"]):
+        return []
+    lines = [f"Departs from the paper in: {'; '.join(departures['common']) or 'nothing common to every method'}."]
+    lines += [f"- {label} also: {'; '.join(deps)}." for label, deps in departures["by_method"].items()]
+    return [*lines, ""]
 
 
 def sweep(methods: list[str], tasks: list[str], seeds: list[str], preset: str, root: str, launcher: str | None,

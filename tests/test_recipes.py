@@ -234,7 +234,8 @@ def _load_table1():
     return module
 
 
-def _fake_run(path, method, label, seed, train_returns, moderate, extra=(), commit="c0ffee", dirty=False):
+def _fake_run(path, method, label, seed, train_returns, moderate, extra=(), commit="c0ffee", dirty=False,
+              task="pendulum"):
     extra = list(extra)
     iterations = [{"iteration": i, "eval": {"train": {"mean": t, "std": 0.0}, "moderate": {"mean": m, "std": 0.0}}}
                   for i, (t, m) in enumerate(zip(train_returns, moderate))]
@@ -242,8 +243,8 @@ def _fake_run(path, method, label, seed, train_returns, moderate, extra=(), comm
 
     from torchrl_cadm.training.config import paper_departures
 
-    departures = paper_departures(resolve_config({"task": "pendulum", "method": method, "preset": "cpu"}))
-    run = {"method": method, "method_label": label, "task": "pendulum", "seed": seed, "preset": "cpu",
+    departures = paper_departures(resolve_config({"task": task, "method": method, "preset": "cpu"}))
+    run = {"method": method, "method_label": label, "task": task, "seed": seed, "preset": "cpu",
            "status": "complete", "metadata": {"wall_time_s": 1.0, "commit": commit, "git_dirty": dirty},
            "protocol_departures": departures + extra,
            "iterations": iterations, "summary": summarize_run(iterations)}
@@ -276,6 +277,21 @@ def test_table1_aggregates_seeds_beside_the_paper(tmp_path):
     assert "-600.0 +- 141.4 (n=2) [-593.7 +- 48.6]" in md and "not the paper's" in md
     assert "Runs from commit `c0ffee`, clean tree." in md
     assert json.loads((tmp_path / "t1.json").read_text())["metadata"]["command"].startswith("python ")
+
+
+def test_table1_lists_each_tasks_departures_under_it(tmp_path):
+    table1 = _load_table1()
+    _fake_run(tmp_path / "a.json", "cadm_vanilla", "Vanilla + CaDM", 0, [-300], [-500])
+    _fake_run(tmp_path / "b.json", "vanilla_dm", "Vanilla DM", 0, [-300], [-500])
+    _fake_run(tmp_path / "c.json", "cadm_vanilla", "Vanilla + CaDM", 0, [300], [200], task="halfcheetah")
+    out = table1.main([str(tmp_path), "--out", str(tmp_path / "t")])
+    pendulum = out["tables"]["cpu"]["task_departures"]["pendulum"]
+    assert "protocol.iterations=6 (paper: 20)" in pendulum["common"]
+    assert pendulum["by_method"]["Vanilla DM"] == ["protocol.batch_size=64 (paper: 32)"]  # the paper's 32 vs 256
+    md = (tmp_path / "t.md").read_text()
+    cheetah = md[md.index("### halfcheetah"):md.index("### pendulum")]
+    assert "planner.cem_iterations=3 (paper: 5)" in cheetah and "model.hidden" not in cheetah  # the paper's model
+    assert "- Vanilla DM also: protocol.batch_size=64 (paper: 32)." in md[md.index("### pendulum"):]
 
 
 def test_registered_method_plugs_into_the_loop_with_its_options(tmp_path):

@@ -155,8 +155,9 @@ _SCALED = {
 }
 
 
-# ``cpu`` on the MuJoCo / dm_control tasks (1000-step episodes), on top of ``_SCALED["cpu"]``: the largest protocol
-# whose one run (Vanilla DM, Vanilla + CaDM, oracle) fits about 40 minutes of one core of the slow AVX2 machines. It
+# ``cpu`` on the MuJoCo / dm_control tasks (1000-step episodes), on top of ``_SCALED["cpu"]``: sized for one run
+# (Vanilla DM, Vanilla + CaDM, oracle) in about 40 minutes of one core of the slow AVX2 machines (measured on
+# HalfCheetah: 12-21 min, two runs side by side; see docs/recipes.md). It
 # keeps what the paper's claim rests on (the 4x200 model, the 256-128-64 encoder, K = M = 10, beta = 0.5, the
 # parameter sets, whole 1000-step episodes) and scales the data (5 iterations x 2 episodes), the fit, the planner
 # (the ``cpu`` CEM: 100 candidates, horizon 15, 3 iterations) and the evaluation (1 episode per corner, after

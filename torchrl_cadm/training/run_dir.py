@@ -25,6 +25,11 @@ import tempfile
 from collections.abc import Mapping, Sequence
 
 import torch
+# imported with the package, not on the first plot: a preemption signal (submitit's SIGUSR2) that lands inside
+# matplotlib's import surfaces as a RuntimeError instead of the exit the launcher requeues; the object API leaves the
+# user's pyplot backend alone
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from torchrl_cadm.metadata import provenance, run_metadata  # noqa: F401  (re-exported for the loops)
 
@@ -119,12 +124,9 @@ def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") 
         path: output file.
         title: figure title.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     regimes = [r for r in (history[-1].get("eval") or {})] if history else []
     for regime in regimes:
         pts = [(h["iteration"], h["eval"][regime]["mean"], h["eval"][regime]["std"]) for h in history
@@ -138,4 +140,3 @@ def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") 
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)

@@ -122,7 +122,7 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
     (:func:`_sections.check_section`); ``allow_dirty`` / ``allow_mixed`` accept such sections and mark them.
     A cell's ``std`` is the sample standard deviation over seeds (ddof = 1).
     """
-    groups: dict = defaultdict(lambda: {"runs": [], "departures": set(), "values": defaultdict(dict),
+    groups: dict = defaultdict(lambda: {"runs": [], "values": defaultdict(dict),
                                         "task_departures": defaultdict(lambda: defaultdict(set))})
     for path, run in load_runs(files):
         group = groups[protocol_name(run)]
@@ -131,7 +131,6 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
                               "seed": run["seed"], "status": run["status"],
                               "iterations": len(run["iterations"]), "commit": commit, "dirty": dirty,
                               "wall_time_s": run["metadata"]["wall_time_s"]})
-        group["departures"].update(run.get("protocol_departures", []))
         group["task_departures"][run["task"]][run["method_label"]].update(run.get("protocol_departures", []))
         entry = run["summary"][select]
         for regime, value in entry["returns"].items():
@@ -140,10 +139,12 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
     for protocol, group in groups.items():
         built = build_tables(protocol, group["runs"], group["values"], TABLE1, PAIRS, REGIMES,
                              allow_dirty=allow_dirty, allow_mixed=allow_mixed)
-        out[protocol] = {"runs": group["runs"], "departures": sorted(group["departures"]),
+        departures = set().union(*(deps for by_label in group["task_departures"].values()
+                                   for deps in by_label.values()))
+        out[protocol] = {"runs": group["runs"], "departures": sorted(departures),
                          "task_departures": {task: _split_departures(by_label)
                                              for task, by_label in sorted(group["task_departures"].items())},
-                         "paper_protocol": not group["departures"], **built}
+                         "paper_protocol": not departures, **built}
     return out
 
 

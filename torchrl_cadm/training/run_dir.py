@@ -28,7 +28,6 @@ import torch
 # imported with the package, not on the first plot: a preemption signal (submitit's SIGUSR2) that lands inside
 # matplotlib's import surfaces as a RuntimeError instead of the exit the launcher requeues; the object API leaves the
 # user's pyplot backend alone
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from torchrl_cadm.metadata import provenance, run_metadata  # noqa: F401  (re-exported for the loops)
@@ -125,7 +124,6 @@ def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") 
         title: figure title.
     """
     fig = Figure(figsize=(6, 4))
-    FigureCanvasAgg(fig)
     ax = fig.subplots()
     regimes = [r for r in (history[-1].get("eval") or {})] if history else []
     for regime in regimes:

@@ -36,7 +36,7 @@ from torchrl_cadm.envs import get_task  # noqa: E402
 from torchrl_cadm.modules import StackedHistoryEncoder  # noqa: E402
 from torchrl_cadm.training.config import resolve_config  # noqa: E402
 from torchrl_cadm.training.fit import fit_model  # noqa: E402
-from torchrl_cadm.training.methods import get_method  # noqa: E402
+from torchrl_cadm.methods import get_method  # noqa: E402
 from torchrl_cadm.training.run_dir import write_json  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")

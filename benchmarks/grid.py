@@ -51,7 +51,7 @@ from table2 import _pairs, run_name  # noqa: E402
 
 from torchrl_cadm.modelfree.config import paper_total_frames  # noqa: E402
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS  # noqa: E402
-from torchrl_cadm.training.methods import get_method  # noqa: E402
+from torchrl_cadm.methods import get_method  # noqa: E402
 from torchrl_cadm.training.run_dir import read_json  # noqa: E402
 
 DEFAULT_ROOTS = {1: os.path.join(HERE, "results", "tmp", "table1"), 2: os.path.join(HERE, "results", "tmp", "table2")}

@@ -47,7 +47,7 @@ from _meta import run_metadata  # noqa: E402
 from _sections import build_tables, format_cell, legend, run_provenance, section_markdown, write_outputs  # noqa: E402
 
 from torchrl_cadm.training.config import paper_departures, resolve_config  # noqa: E402
-from torchrl_cadm.training.methods import get_method  # noqa: E402
+from torchrl_cadm.methods import get_method  # noqa: E402
 from torchrl_cadm.training.published import TABLE1  # noqa: E402
 
 ROW_ORDER = ("Vanilla DM", "Stacked DM", "GrBAL", "ReBAL", "PE-TS", "Vanilla + CaDM", "PE-TS + CaDM")

@@ -2,7 +2,7 @@
 (Nagabandi et al., ICLR 2019), planned with random shooting.
 
 Run: ``python recipes/grbal.py [task=pendulum] [preset=cpu|paper|tiny] [seed=0] [options.<name>=value ...]``
-(config: recipes/config/grbal.yaml + common.yaml; the method: torchrl_cadm.training.methods_meta).
+(config: recipes/config/grbal.yaml + common.yaml; the method: torchrl_cadm.methods.meta_rl).
 """
 
 from torchrl_cadm.training.cli import hydra_main

@@ -17,7 +17,7 @@ from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.training import resolve_config
 from torchrl_cadm.training.fit import fit_model
 from torchrl_cadm.training.loop import _append_method_transforms, collect, set_episode_length
-from torchrl_cadm.training.methods import get_method
+from torchrl_cadm.methods import get_method
 
 FACTORIES = {torch.zeros, torch.ones, torch.empty, torch.full, torch.rand, torch.randn, torch.randint, torch.arange,
              torch.tensor, torch.as_tensor, torch.linspace, torch.eye, torch.randperm}

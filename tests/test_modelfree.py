@@ -23,7 +23,9 @@ from torchrl_cadm.modelfree import (
     make_ppo_modules,
 )
 from torchrl_cadm.modelfree.config import PPO_DEFAULTS, resolve_ppo_config
-from torchrl_cadm.modelfree.train import build_ppo, noise_reuse, trainable_parameters, train_ppo, update
+from torchrl_cadm.modelfree.build import build_ppo
+from torchrl_cadm.modelfree.ppo import noise_reuse, trainable_parameters, update
+from torchrl_cadm.modelfree.train import train_ppo
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -345,7 +347,7 @@ def _fake_cadm_run(tmp_path, method="cadm_vanilla"):
     from torchrl_cadm.training import checkpoint as ckpt
     from torchrl_cadm.training import run_dir as rd
     from torchrl_cadm.training.config import resolve_config
-    from torchrl_cadm.training.methods import get_method
+    from torchrl_cadm.methods import get_method
 
     cfg = resolve_config({"task": "pendulum", "method": method, "preset": "tiny", "run_dir": str(tmp_path / method)})
     spec = get_method(method)

@@ -147,7 +147,7 @@ def test_compiled_rollout_equals_eager():
 
 @pytest.mark.parametrize("kind", ["rs", "cem"])
 def test_recipe_planner_compile_setting_reaches_the_planner(kind):
-    from torchrl_cadm.training.methods import build_planner
+    from torchrl_cadm.methods import build_planner
 
     task = "pendulum"
     model = CaDMWorldModel(task, context_dim=2, hidden=(8,))

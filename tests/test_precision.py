@@ -15,7 +15,7 @@ from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv
 from torchrl_cadm.planners.rollout import member_context
 from torchrl_cadm.precision import check_precision, precision_context
 from torchrl_cadm.training import fit_model, paper_departures, resolve_config
-from torchrl_cadm.training.methods import build_planner
+from torchrl_cadm.methods import build_planner
 
 from synthetic import DampedGainTask, damped_gain_data
 

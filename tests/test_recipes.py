@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_cadm.training import DEFAULTS, method_names, resolve_config, train
+from torchrl_cadm.methods import method_names
+from torchrl_cadm.training import DEFAULTS, resolve_config, train
 from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -295,21 +296,21 @@ def test_table1_lists_each_tasks_departures_under_it(tmp_path):
 
 
 def test_registered_method_plugs_into_the_loop_with_its_options(tmp_path):
-    from torchrl_cadm.training import methods
+    from torchrl_cadm.methods import context_models, registry
 
     seen = {}
 
     def build(spec, task, cfg):
         seen["options"] = dict(cfg["options"])
-        return methods.build_context_model(spec, task, cfg)
+        return context_models.build_context_model(spec, task, cfg)
 
-    spec = methods.register_method(methods.MethodSpec(
+    spec = registry.register_method(registry.MethodSpec(
         "toy_method", "Toy", build, config_defaults={"tiny": {"options": {"inner_steps": 2, "inner_lr": 0.1}}}))
     try:
         out = train(tiny(tmp_path, method="toy_method", options={"inner_lr": 0.5}, protocol={"iterations": 1}),
                     verbose=False)
     finally:
-        methods._METHODS.pop(spec.name)
+        registry._METHODS.pop(spec.name)
     assert seen["options"] == {"inner_steps": 2, "inner_lr": 0.5}  # preset default, then the user's value
     assert out["method_label"] == "Toy" and out["status"] == "complete"
 
@@ -317,7 +318,7 @@ def test_registered_method_plugs_into_the_loop_with_its_options(tmp_path):
 def test_evaluation_resets_the_planner_inside_the_policy():
     from torchrl_cadm.envs import get_task
     from torchrl_cadm.training.evaluate import reset_planners
-    from torchrl_cadm.training.methods import get_method
+    from torchrl_cadm.methods import get_method
 
     cfg = resolve_config({"task": "pendulum", "method": "cadm_vanilla", "preset": "tiny", "planner": {"type": "cem"}})
     spec = get_method("cadm_vanilla")

@@ -20,7 +20,7 @@ from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
 from torchrl_cadm.training.cli import run_config
 from torchrl_cadm.training.config import resolve_config
-from torchrl_cadm.training.methods import get_method
+from torchrl_cadm.methods import get_method
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -5,7 +5,7 @@ defaults:
   - _self_
 
 method: grbal
-# null: the preset's value (torchrl_cadm/training/methods_meta.py GRBAL_DEFAULTS); paper 1e-3, 1, false, relu
+# null: the preset's value (torchrl_cadm/methods/meta_rl.py GRBAL_DEFAULTS); paper 1e-3, 1, false, relu
 options:
   inner_lr: null      # adaptation SGD step size (cpu / tiny presets: 0.03)
   inner_steps: null   # SGD steps per adaptation

@@ -5,7 +5,7 @@ defaults:
   - _self_
 
 method: rebal
-# null: the preset's value (torchrl_cadm/training/methods_meta.py REBAL_DEFAULTS); model.future_length is the
+# null: the preset's value (torchrl_cadm/methods/meta_rl.py REBAL_DEFAULTS); model.future_length is the
 # training segment length T of protocol.batch_unit=segment (cpu / tiny); paper: batch_unit=episode (whole episodes)
 options:
   hidden_size: null   # LSTM units; paper 256 (cpu 64)

@@ -1,7 +1,7 @@
 """The whole analysis of a trained model, and of a run directory (what ``python -m torchrl_cadm.analysis`` runs).
 
 :func:`load_run` rebuilds a run's models from its saved ``config.yaml`` with the method's own builder
-(:mod:`torchrl_cadm.training.methods`) and loads the last checkpoint into them. :func:`analyze_models` collects
+(:mod:`torchrl_cadm.methods`) and loads the last checkpoint into them. :func:`analyze_models` collects
 fresh random-action episodes per regime and writes the figures: context embeddings coloured by each physics
 parameter (``contexts_pca.png``, ``contexts_tsne.png``), error against the main parameter
 (``prediction_error.png``), open-loop rollouts (``rollout.png`` for the first regime, ``rollout_<regime>.png``
@@ -41,7 +41,7 @@ SEED_OFFSET = 54_321
 @dataclass
 class LoadedRun:
     """A run rebuilt from its directory: ``cfg`` (the saved config), ``task``, the method's ``parts``
-    (:class:`~torchrl_cadm.training.methods.MethodParts`, weights of the last checkpoint loaded, eval mode) and
+    (:class:`~torchrl_cadm.methods.MethodParts`, weights of the last checkpoint loaded, eval mode) and
     the checkpoint's ``iteration``."""
 
     run_dir: str
@@ -60,7 +60,7 @@ def load_run(run_dir: str, device: str = "cpu") -> LoadedRun:
     """
     from torchrl_cadm.envs import get_task
     from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_model_state
-    from torchrl_cadm.training.methods import get_method
+    from torchrl_cadm.methods import get_method
     from torchrl_cadm.training.run_dir import load_config
 
     try:

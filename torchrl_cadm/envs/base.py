@@ -203,3 +203,8 @@ def get_task(name: str | Task) -> Task:
     if name not in _TASKS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(task_names())}")
     return _TASKS[name]()
+
+
+def episode_steps(task: str | Task, max_episode_steps: int | None = None) -> int:
+    """Steps per episode: ``max_episode_steps`` when given, else the task's own episode length."""
+    return max_episode_steps or get_task(task).episode_length

@@ -8,9 +8,8 @@ from torchrl_cadm.modelfree.conditioning import (
     PolicyInput,
     ProbabilisticContextInput,
     StackedHistoryInput,
-    load_cadm_encoder,
-    make_conditioning,
 )
+from torchrl_cadm.modelfree.build import build_ppo, load_cadm_encoder, make_conditioning
 from torchrl_cadm.modelfree.normalization import RewardScaler, RunningNormalizer
 from torchrl_cadm.modelfree.policies import make_actor, make_critic, make_ppo_modules
 
@@ -23,6 +22,7 @@ __all__ = [
     "RewardScaler",
     "RunningNormalizer",
     "StackedHistoryInput",
+    "build_ppo",
     "load_cadm_encoder",
     "make_actor",
     "make_conditioning",

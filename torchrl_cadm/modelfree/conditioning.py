@@ -27,9 +27,9 @@ Example:
     ...                  ("history", "observation_delta"): torch.randn(4, 10, 3),
     ...                  ("history", "action"): torch.randn(4, 10, 1),
     ...                  ("history", "mask"): torch.ones(4, 10, dtype=torch.bool)}, [4])
-    >>> [make_conditioning(m, task, history_length=10)(td.clone())["policy_input"].shape[-1]
-    ...  for m in ("ppo", "stacked_ppo", "ppo_pc")]
-    [3, 43, 13]
+    >>> [module(td.clone())["policy_input"].shape[-1]
+    ...  for module in (ObservationInput(task), StackedHistoryInput(task, 10))]
+    [3, 43]
 """
 
 from __future__ import annotations
@@ -340,77 +340,4 @@ class ProbabilisticContextInput(PolicyInput):
                                 default_value=0.0, expand_specs=True)
 
 
-def make_conditioning(method: str, task, *, history_length: int = 10, encoder: nn.Module | None = None,
-                      normalize: bool = True, latent_dim: int = 10, hidden: Sequence[int] = (256, 128, 64),
-                      out_key: NestedKey = "policy_input") -> PolicyInput:
-    """The policy-input module of a model-free ``method`` (one of :data:`CONDITIONINGS`).
 
-    Args:
-        method: ``"ppo"``, ``"stacked_ppo"``, ``"ppo_cadm"``, ``"ppo_pc"`` or ``"ppo_ep"`` (an untrained probe: see
-            :mod:`torchrl_cadm.modelfree.probing`).
-        task: the task.
-        history_length: K of the env's history (stacked and PC).
-        encoder: the pretrained CaDM encoder (``ppo_cadm`` only; see :func:`load_cadm_encoder`).
-        normalize: running normalization of the raw features.
-        latent_dim, hidden: the PC / EP encoder's latent width and hidden widths.
-        out_key: where the policy input is written.
-
-    Raises:
-        ValueError: for an unknown method (listing the valid ones) or ``ppo_cadm`` without an encoder.
-    """
-    common = {"normalize": normalize, "out_key": out_key}
-    if method == "ppo":
-        return ObservationInput(task, **common)
-    if method == "stacked_ppo":
-        return StackedHistoryInput(task, history_length, **common)
-    if method == "ppo_cadm":
-        if encoder is None:
-            raise ValueError("ppo_cadm needs a pretrained CaDM encoder (context.cadm_run_dir=<a cadm run directory>)")
-        return CaDMContextInput(task, encoder, **common)
-    if method == "ppo_pc":
-        return ProbabilisticContextInput(task, history_length, latent_dim=latent_dim, hidden=hidden, **common)
-    if method == "ppo_ep":
-        from torchrl_cadm.modelfree.probing import EnvironmentProbeInput
-
-        return EnvironmentProbeInput(task, history_length, latent_dim=latent_dim, hidden=hidden, **common)
-    raise ValueError(f"unknown model-free method {method!r}; valid methods: {', '.join(CONDITIONINGS)}")
-
-
-def load_cadm_encoder(run_dir: str, task_name: str | None = None, device: str | torch.device = "cpu") -> nn.Module:
-    """The trained context encoder of a model-based CaDM run directory (``cadm_vanilla`` / ``cadm_pets`` recipes).
-
-    Rebuilds the run's modules from its ``config.yaml`` and loads its last ``checkpoint.pt``.
-
-    Args:
-        run_dir: the model-based run directory.
-        task_name: if given, the run must be on this task.
-        device: where to load it.
-
-    Raises:
-        ValueError: when the directory is not a run, its method has no CaDM context encoder, or its task differs.
-    """
-    import os
-
-    from torchrl_cadm.envs import get_task
-    from torchrl_cadm.training import checkpoint as ckpt
-    from torchrl_cadm.training import run_dir as rd
-    from torchrl_cadm.training.config import resolve_config
-    from torchrl_cadm.training.methods import get_method
-
-    try:
-        cfg = rd.load_config(run_dir)
-    except FileNotFoundError as err:
-        raise ValueError(f"context.cadm_run_dir={run_dir!r}: {err}") from None
-    cfg.update(resume=None, run_dir=None, device=str(device))
-    cfg = resolve_config(cfg)
-    spec = get_method(cfg["method"])
-    if spec.encoder != "context":
-        raise ValueError(f"{run_dir!r} is a {cfg['method']!r} run, which has no CaDM context encoder; use a run of "
-                         f"cadm_vanilla or cadm_pets")
-    if task_name is not None and cfg["task"] != task_name:
-        raise ValueError(f"{run_dir!r} was trained on {cfg['task']!r}, not on {task_name!r}")
-    parts = spec.build(spec, get_task(cfg["task"]), cfg)
-    state = ckpt.load_model_state(os.path.join(run_dir, ckpt.CHECKPOINT_NAME), device)
-    for name, module in parts.modules.items():
-        module.load_state_dict(state["models"][name])
-    return parts.encoder.to(device)

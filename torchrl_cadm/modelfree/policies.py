@@ -19,7 +19,7 @@ Example:
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from torchrl_cadm.envs import get_task
-    >>> from torchrl_cadm.modelfree.conditioning import make_conditioning
+    >>> from torchrl_cadm.modelfree import make_conditioning
     >>> task = get_task("pendulum")
     >>> actor, critic = make_ppo_modules(task, make_conditioning("ppo", task))
     >>> td = actor(TensorDict({"observation": torch.randn(5, 3)}, [5]))

@@ -222,7 +222,7 @@ def train_probe(task, cfg: Mapping, ep: EnvironmentProbeInput, *, frames: int, v
 
     from torchrl_cadm.envs import make_env
     from torchrl_cadm.modelfree.policies import make_critic
-    from torchrl_cadm.modelfree.train import trainable_parameters, update
+    from torchrl_cadm.modelfree.ppo import trainable_parameters, update
     from torchrl_cadm.modules import CaDMWorldModel
     from torchrl_cadm.training.loop import set_episode_length
 

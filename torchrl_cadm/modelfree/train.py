@@ -39,7 +39,9 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 import torch
 
+from torchrl_cadm.modelfree.build import build_ppo
 from torchrl_cadm.modelfree.config import METHOD_LABELS, ppo_departures, resolve_ppo_config
+from torchrl_cadm.modelfree.ppo import EpisodeReturns, trainable_parameters, update
 from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
 from torchrl_cadm.training.report import format_table, summarize_run
@@ -47,75 +49,6 @@ from torchrl_cadm.training.report import format_table, summarize_run
 #: what a resumed run may change; everything else comes from the run directory's config
 _RESUMABLE = ("collector.total_frames", "progress", "logger")
 
-
-def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = False) -> dict:
-    """The conditioning module, actor, critic, GAE and ClipPPOLoss of a resolved PPO config.
-
-    Args:
-        cfg: a resolved PPO config.
-        task: the task.
-        train_probe: for ``ppo_ep``, run phase 1 (the probe and its encoder) now; ``False`` when the weights
-            come from a checkpoint.
-        verbose: print the probe's progress.
-
-    Returns:
-        ``{"conditioning", "actor", "critic", "advantage", "loss", "policy", "probe_log"}``; ``policy`` is what
-        collects and is evaluated (the actor, or for ``ppo_ep`` the probe-then-actor
-        :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`); ``probe_log`` is phase 1's per-batch log (``ppo_ep``).
-    """
-    from torchrl.objectives import ClipPPOLoss
-    from torchrl.objectives.value import GAE
-
-    from torchrl_cadm.modelfree.conditioning import load_cadm_encoder, make_conditioning
-    from torchrl_cadm.modelfree.policies import make_ppo_modules
-    from torchrl_cadm.modelfree.normalization import RewardScaler
-
-    ctx, lo = cfg["context"], cfg["loss"]
-    encoder = None
-    if cfg["method"] == "ppo_cadm":
-        encoder = load_cadm_encoder(ctx["cadm_run_dir"], task.name, cfg["device"])
-    conditioning = make_conditioning(cfg["method"], task, history_length=cfg["env"]["history_length"],
-                                     encoder=encoder, normalize=bool(cfg["networks"]["normalize_observations"]),
-                                     latent_dim=ctx["pc_latent_dim"], hidden=tuple(ctx["pc_hidden"]))
-    actor, critic = make_ppo_modules(task, conditioning, hidden=tuple(cfg["networks"]["hidden"]))
-    actor.to(cfg["device"])
-    critic.to(cfg["device"])
-    policy, probe_log = actor, None
-    if cfg["method"] == "ppo_ep":
-        from torchrl_cadm.modelfree.probing import ProbingPolicy
-        from torchrl_cadm.modelfree.probing import train_probe as run_probe
-
-        if train_probe:
-            probe_log = run_probe(task, cfg, conditioning, frames=ctx["ep_probe_frames"], verbose=verbose)
-        conditioning.freeze_probe()
-        policy = ProbingPolicy(actor, conditioning)
-    advantage = GAE(gamma=lo["gamma"], lmbda=lo["lmbda"], value_network=critic, average_gae=False)
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=lo["clip_epsilon"], entropy_coeff=lo["entropy_coeff"],
-                       critic_coeff=lo["critic_coeff"], loss_critic_type="l2",
-                       normalize_advantage=bool(lo["normalize_advantage"]),
-                       clip_value=bool(lo["clip_value"]))
-    scaler = RewardScaler(cfg["env"]["num_envs"], lo["gamma"], enabled=bool(lo["scale_rewards"]))
-    return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss,
-            "policy": policy, "probe_log": probe_log, "reward_scaler": scaler}
-
-
-def trainable_parameters(*modules: torch.nn.Module) -> list[torch.nn.Parameter]:
-    """The distinct parameters with ``requires_grad`` of ``modules`` (a frozen CaDM encoder is left out)."""
-    seen, out = set(), []
-    for module in modules:
-        for p in module.parameters():
-            if p.requires_grad and id(p) not in seen:
-                seen.add(id(p))
-                out.append(p)
-    return out
-
-
-def noise_reuse(conditioning):
-    """The context in which stored sampling noise is reused (PPO + PC's update phase); a no-op otherwise."""
-    import contextlib
-
-    reuse = getattr(conditioning, "reusing_noise", None)
-    return reuse() if reuse is not None else contextlib.nullcontext()
 
 
 def _resume_config(cfg: Mapping) -> dict:
@@ -135,74 +68,6 @@ def _resume_config(cfg: Mapping) -> dict:
     saved.update(resume=None, run_dir=os.path.abspath(str(cfg["resume"])))
     return resolve_ppo_config(saved)
 
-
-class _EpisodeReturns:
-    """Returns of the training episodes completed in each collected batch (running sums across batches)."""
-
-    def __init__(self, num_envs: int):
-        self.running = torch.zeros(num_envs, dtype=torch.float64)
-
-    def __call__(self, data) -> list[float]:
-        reward = data.get(("next", "reward")).reshape(data.shape[0], data.shape[1]).double()
-        done = data.get(("next", "done")).reshape(data.shape[0], data.shape[1])
-        finished = []
-        for t in range(reward.shape[1]):
-            self.running += reward[:, t]
-            finished += self.running[done[:, t]].tolist()
-            self.running[done[:, t]] = 0.0
-        return finished
-
-
-def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequence[torch.nn.Parameter]) -> dict:
-    """One PPO update on a collected ``[num_envs, T]`` batch; returns the mean of each logged loss term.
-
-    ``buffer`` is an empty-able replay buffer with a without-replacement sampler and no fixed batch size (each epoch
-    is ``minibatches`` draws of ``ceil(frames / minibatches)``)."""
-    conditioning, loss_module = parts["conditioning"], parts["loss"]
-    o = cfg["optim"]
-    beta = float(cfg["context"]["pc_beta"])
-    pop_kl = getattr(conditioning, "pop_kl", None)
-    scaler = parts.get("reward_scaler")
-    if scaler is not None:  # the advantages and value targets see scaled rewards; the logged returns do not
-        shape = (data.shape[0], data.shape[1])
-        reward = data.get(("next", "reward"))
-        scaled = scaler(reward.reshape(shape), data.get(("next", "done")).reshape(shape))
-        data.set(("next", "reward"), scaled.reshape(reward.shape))
-    acting = getattr(conditioning, "acting_mask", None)
-    with noise_reuse(conditioning):
-        with torch.no_grad():
-            parts["advantage"](data)
-        flat = data.reshape(-1)
-        if acting is not None:  # PPO + EP: the probe's steps are not the actor's
-            flat = flat[acting(flat)]
-        buffer.empty()
-        buffer.extend(flat)
-        size = -(-len(flat) // o["minibatches"])
-        sums: dict[str, float] = {}
-        steps = 0
-        for _ in range(o["epochs"]):
-            for _ in range(o["minibatches"]):
-                batch = buffer.sample(size)
-                out = loss_module(batch)
-                terms = {k: v for k, v in out.items() if k.startswith("loss_")}
-                kl = pop_kl() if pop_kl is not None else None
-                if kl is not None:
-                    terms["loss_kl"] = beta * kl.mean()
-                total = sum(terms.values())
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                if o["max_grad_norm"] is not None:
-                    torch.nn.utils.clip_grad_norm_(params, float(o["max_grad_norm"]))
-                optimizer.step()
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                for k in ("entropy", "kl_approx", "clip_fraction", "explained_variance"):
-                    if k in out:
-                        sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
-                steps += 1
-    # after the epochs: the next batch is collected and updated under the same statistics (first ratio 1)
-    conditioning.update_normalizer(data)
-    return {k: v / steps for k, v in sums.items()}
 
 
 def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
@@ -294,7 +159,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
                                     sampler=SamplerWithoutReplacement())
     lr0, clip0 = float(cfg["optim"]["lr"]), float(cfg["loss"]["clip_epsilon"])
     total_updates = max(1, -(-total // fpb))
-    episode_returns = _EpisodeReturns(e["num_envs"])
+    episode_returns = EpisodeReturns(e["num_envs"])
     status = "running"
     bar = None
     if cfg["progress"]:

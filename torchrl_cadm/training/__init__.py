@@ -18,28 +18,23 @@ from torchrl_cadm.training.config import (
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env, run_episodes
 from torchrl_cadm.training.fit import BATCH_UNITS, FitResult, fit_model
 from torchrl_cadm.training.loop import collect, train
-from torchrl_cadm.training.methods import MethodParts, MethodSpec, get_method, method_names, register_method
+from torchrl_cadm.methods import MethodParts, MethodSpec, get_method, method_names, register_method
 from torchrl_cadm.training.report import format_table, summarize_run
 
 __all__ = [
     "BATCH_UNITS",
     "DEFAULTS",
     "FitResult",
-    "MethodParts",
-    "MethodSpec",
     "UnsafeCheckpointError",
     "PRESETS",
     "collect",
     "evaluate",
     "fit_model",
     "format_table",
-    "get_method",
     "load_checkpoint",
     "load_model_state",
     "make_eval_env",
-    "method_names",
     "paper_departures",
-    "register_method",
     "resolve_config",
     "run_episodes",
     "save_checkpoint",

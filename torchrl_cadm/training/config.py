@@ -32,6 +32,8 @@ from typing import Any
 
 import torch
 
+from torchrl_cadm.methods import get_method
+
 PRESETS = ("paper", "cpu", "tiny")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 PLANNER_TYPES = ("auto", "rs", "cem")
@@ -207,8 +209,6 @@ def preset_values(preset: str, task: str, method: str) -> dict:
         task: a registered task name (decides random shooting vs CEM in the ``paper`` preset).
         method: a registered method name (its ensemble size, probabilistic flag and particles).
     """
-    from torchrl_cadm.training.methods import get_method
-
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
     spec = get_method(method)
@@ -263,8 +263,6 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
 def _check_task_and_method(task: str, method: str) -> None:
     import torchrl_cadm.envs  # noqa: F401  (registers the tasks)
     from torchrl_cadm.envs.base import get_task
-    from torchrl_cadm.training.methods import get_method
-
     get_task(task)
     get_method(method)
 
@@ -301,8 +299,6 @@ def validate_config(cfg: Mapping) -> None:
              f"({p['episodes_per_iteration']})")
     _require(float(p["lr"]) > 0, f"protocol.lr must be > 0, got {p['lr']!r}")
     from torchrl_cadm.training.fit import BATCH_UNITS
-    from torchrl_cadm.training.methods import get_method
-
     spec = get_method(cfg["method"])
     _require(p["batch_unit"] in BATCH_UNITS, f"unknown protocol.batch_unit {p['batch_unit']!r}; valid batch units: "
                                              f"{', '.join(BATCH_UNITS)}")
@@ -364,9 +360,9 @@ def validate_config(cfg: Mapping) -> None:
 
 def episode_length(cfg: Mapping) -> int:
     """The episode length of a resolved config: ``protocol.max_episode_steps`` or the task's own."""
-    from torchrl_cadm.envs.base import get_task
+    from torchrl_cadm.envs.base import episode_steps
 
-    return cfg["protocol"]["max_episode_steps"] or get_task(cfg["task"]).episode_length
+    return episode_steps(cfg["task"], cfg["protocol"]["max_episode_steps"])
 
 
 def check_device(device: str) -> None:
@@ -420,7 +416,7 @@ def structural_departures(method: str) -> list[str]:
 
     :func:`paper_departures` lists a config's values that differ from the ``paper`` preset (``[]`` for the
     preset itself); this lists the fixed, structural differences of the model fitting that remain even then
-    (shared ones, then the method's own :attr:`~torchrl_cadm.training.methods.MethodSpec.fixed_departures`),
+    (shared ones, then the method's own :attr:`~torchrl_cadm.methods.MethodSpec.fixed_departures`),
     each prefixed by its row id in ``docs/fidelity.md``. The other deliberate departures (envs, planners,
     models) are rows of ``docs/fidelity.md`` too and hold for every preset.
 
@@ -428,8 +424,6 @@ def structural_departures(method: str) -> list[str]:
         >>> [d.split(":")[0] for d in structural_departures("cadm_vanilla")]
         ['data-1', 'data-2', 'data-4', 'loss-1']
     """
-    from torchrl_cadm.training.methods import get_method
-
     return [*COMMON_FIT_DEPARTURES, *get_method(method).fixed_departures]
 
 

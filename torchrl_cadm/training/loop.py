@@ -249,7 +249,7 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     from torchrl_cadm.envs import get_task, make_env
     from torchrl_cadm.training.evaluate import evaluate, make_eval_env
     from torchrl_cadm.training.fit import fit_model
-    from torchrl_cadm.training.methods import get_method
+    from torchrl_cadm.methods import get_method
 
     start = time.time()
     cfg = dict(cfg or {})

@@ -2,7 +2,7 @@
 
 Package data, so nothing reads ``shared/`` at run time; ``tests/test_recipes.py`` checks it against
 ``shared/reference/cadm2020.json`` number by number. Keys: task, then the method's Table 1 label
-(:attr:`~torchrl_cadm.training.methods.MethodSpec.label`), then regime -> ``(mean, std)``.
+(:attr:`~torchrl_cadm.methods.MethodSpec.label`), then regime -> ``(mean, std)``.
 
 Example:
     >>> TABLE1["pendulum"]["Vanilla + CaDM"]["moderate"]

@@ -1,7 +1,7 @@
 """The model-based meta-RL baselines of the paper's Table 1 as registered methods: ``grbal`` and ``rebal``.
 
 Both are the methods of Nagabandi et al. (ICLR 2019), run in the same loop, protocol and evaluation as the
-CaDM methods (:mod:`torchrl_cadm.training.methods`); only the model, the loss and the module in front of
+CaDM methods (:mod:`torchrl_cadm.methods.context_models`); only the model, the loss and the module in front of
 the planner change:
 
 - ``grbal``: :class:`~torchrl_cadm.modules.grbal.GrBALDynamics` meta-trained with
@@ -41,7 +41,13 @@ from collections.abc import Callable, Mapping
 import torch
 from tensordict.nn import TensorDictSequential
 
-from torchrl_cadm.training.methods import MethodParts, MethodSpec, build_planner, register_method
+from torchrl_cadm.envs.base import episode_steps
+from torchrl_cadm.methods.planning import build_planner
+from torchrl_cadm.methods.registry import MethodParts, MethodSpec, register_method
+from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker
+from torchrl_cadm.modules.rebal import ReBALDynamics, ReBALStateTracker
+from torchrl_cadm.objectives.grbal_loss import GrBALLoss
+from torchrl_cadm.objectives.rebal_loss import ReBALLoss
 
 __all__ = ["GRBAL_DEFAULTS", "GRBAL_DEPARTURES", "GRBAL_OPTIONS", "REBAL_DEFAULTS", "REBAL_DEPARTURES", "REBAL_OPTIONS",
            "build_grbal", "build_rebal"]
@@ -134,21 +140,19 @@ def validate_grbal(cfg: Mapping) -> None:
     if m["history_length"] < m["future_length"]:
         raise ValueError(f"grbal adapts on the M = model.future_length ({m['future_length']}) transitions rebuilt "
                          f"from the env history: model.history_length ({m['history_length']}) must be >= it")
-    from torchrl_cadm.training.config import episode_length
-
-    if cfg["protocol"]["batch_unit"] == "window" and episode_length(cfg) < 2 * m["future_length"]:
+    steps = episode_steps(cfg["task"], cfg["protocol"]["max_episode_steps"])
+    if cfg["protocol"]["batch_unit"] == "window" and steps < 2 * m["future_length"]:
         raise ValueError(f"protocol.batch_unit 'window' draws 2M = {2 * m['future_length']}-step windows; the "
-                         f"episodes of {cfg['task']} have {episode_length(cfg)} steps (use batch_unit 'segment')")
+                         f"episodes of {cfg['task']} have {steps} steps (use batch_unit 'segment')")
 
 
 def validate_rebal(cfg: Mapping) -> None:
     """Check ``rebal``'s options (``burn_in`` shorter than the training segment or episode)."""
-    from torchrl_cadm.training.config import episode_length
-
     _check_options(cfg, REBAL_OPTIONS)
     burn_in = cfg["options"]["burn_in"]
     if cfg["protocol"]["batch_unit"] == "episode":
-        length, what = episode_length(cfg), f"episode ({cfg['task']}: {episode_length(cfg)} steps)"
+        length = episode_steps(cfg["task"], cfg["protocol"]["max_episode_steps"])
+        what = f"episode ({cfg['task']}: {length} steps)"
     else:
         length, what = cfg["model"]["future_length"], f"segment model.future_length ({cfg['model']['future_length']})"
     if burn_in >= length:
@@ -174,9 +178,6 @@ def build_grbal(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
         cfg: a resolved config (``model.hidden``, ``model.history_length`` = K, ``model.future_length`` = M,
             ``options``).
     """
-    from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker
-    from torchrl_cadm.objectives.grbal_loss import GrBALLoss
-
     m, o = cfg["model"], cfg["options"]
     model = GrBALDynamics(task, hidden=tuple(m["hidden"]), activation=o["activation"], inner_lr=float(o["inner_lr"]),
                           inner_steps=int(o["inner_steps"]), adapt_batch=m["future_length"],
@@ -193,9 +194,6 @@ def build_rebal(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
         task: the task.
         cfg: a resolved config (``model.future_length`` = training segment length, ``options``).
     """
-    from torchrl_cadm.modules.rebal import ReBALDynamics, ReBALStateTracker
-    from torchrl_cadm.objectives.rebal_loss import ReBALLoss
-
     o = cfg["options"]
     model = ReBALDynamics(task, hidden_size=int(o["hidden_size"]))
     loss = ReBALLoss(model, bptt_length=int(o["bptt_length"]), burn_in=int(o["burn_in"]))

@@ -1,0 +1,94 @@
+"""One PPO update on a collected batch, and the pieces the PPO loops share (parameters, returns, noise reuse)."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Mapping, Sequence
+
+import torch
+
+
+def trainable_parameters(*modules: torch.nn.Module) -> list[torch.nn.Parameter]:
+    """The distinct parameters with ``requires_grad`` of ``modules`` (a frozen CaDM encoder is left out)."""
+    seen, out = set(), []
+    for module in modules:
+        for p in module.parameters():
+            if p.requires_grad and id(p) not in seen:
+                seen.add(id(p))
+                out.append(p)
+    return out
+
+
+def noise_reuse(conditioning):
+    """The context in which stored sampling noise is reused (PPO + PC's update phase); a no-op otherwise."""
+    reuse = getattr(conditioning, "reusing_noise", None)
+    return reuse() if reuse is not None else contextlib.nullcontext()
+
+
+class EpisodeReturns:
+    """Returns of the training episodes completed in each collected batch (running sums across batches)."""
+
+    def __init__(self, num_envs: int):
+        self.running = torch.zeros(num_envs, dtype=torch.float64)
+
+    def __call__(self, data) -> list[float]:
+        reward = data.get(("next", "reward")).reshape(data.shape[0], data.shape[1]).double()
+        done = data.get(("next", "done")).reshape(data.shape[0], data.shape[1])
+        finished = []
+        for t in range(reward.shape[1]):
+            self.running += reward[:, t]
+            finished += self.running[done[:, t]].tolist()
+            self.running[done[:, t]] = 0.0
+        return finished
+
+
+def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequence[torch.nn.Parameter]) -> dict:
+    """One PPO update on a collected ``[num_envs, T]`` batch; returns the mean of each logged loss term.
+
+    ``buffer`` is an empty-able replay buffer with a without-replacement sampler and no fixed batch size (each epoch
+    is ``minibatches`` draws of ``ceil(frames / minibatches)``)."""
+    conditioning, loss_module = parts["conditioning"], parts["loss"]
+    o = cfg["optim"]
+    beta = float(cfg["context"]["pc_beta"])
+    pop_kl = getattr(conditioning, "pop_kl", None)
+    scaler = parts.get("reward_scaler")
+    if scaler is not None:  # the advantages and value targets see scaled rewards; the logged returns do not
+        shape = (data.shape[0], data.shape[1])
+        reward = data.get(("next", "reward"))
+        scaled = scaler(reward.reshape(shape), data.get(("next", "done")).reshape(shape))
+        data.set(("next", "reward"), scaled.reshape(reward.shape))
+    acting = getattr(conditioning, "acting_mask", None)
+    with noise_reuse(conditioning):
+        with torch.no_grad():
+            parts["advantage"](data)
+        flat = data.reshape(-1)
+        if acting is not None:  # PPO + EP: the probe's steps are not the actor's
+            flat = flat[acting(flat)]
+        buffer.empty()
+        buffer.extend(flat)
+        size = -(-len(flat) // o["minibatches"])
+        sums: dict[str, float] = {}
+        steps = 0
+        for _ in range(o["epochs"]):
+            for _ in range(o["minibatches"]):
+                batch = buffer.sample(size)
+                out = loss_module(batch)
+                terms = {k: v for k, v in out.items() if k.startswith("loss_")}
+                kl = pop_kl() if pop_kl is not None else None
+                if kl is not None:
+                    terms["loss_kl"] = beta * kl.mean()
+                total = sum(terms.values())
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                if o["max_grad_norm"] is not None:
+                    torch.nn.utils.clip_grad_norm_(params, float(o["max_grad_norm"]))
+                optimizer.step()
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+                for k in ("entropy", "kl_approx", "clip_fraction", "explained_variance"):
+                    if k in out:
+                        sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
+                steps += 1
+    # after the epochs: the next batch is collected and updated under the same statistics (first ratio 1)
+    conditioning.update_normalizer(data)
+    return {k: v / steps for k, v in sums.items()}

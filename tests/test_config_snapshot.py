@@ -86,13 +86,24 @@ def _renamed_outcome(outcome: dict) -> dict:
 CASES = [(kind, name) for kind in ("model_based", "ppo") for name in sorted(SNAPSHOT[kind])]
 
 
+def _options_unordered(outcome: dict) -> dict:
+    """The departures with the ``options.*`` entries sorted: the order of a method's options is not a value (it
+    followed the user's dict first, then the method's defaults; it follows the method's YAML now)."""
+    out = dict(outcome)
+    if "paper_departures" in out:
+        deps = out["paper_departures"]
+        out["paper_departures"] = ([d for d in deps if not d.startswith("options.")]
+                                   + sorted(d for d in deps if d.startswith("options.")))
+    return out
+
+
 @pytest.mark.parametrize("kind, name", CASES, ids=[f"{k}: {n}" for k, n in CASES])
 def test_config_resolves_as_in_the_snapshot(kind, name):
     """A config resolves to the snapshot's values and departures, or fails with the snapshot's message."""
     case = SNAPSHOT[kind][name]
     expected = _renamed_outcome({k: v for k, v in case.items() if k != "input"})
     got = json.loads(json.dumps(GENERATOR.OUTCOMES[kind](rename_keys(case["input"]))))
-    assert got == expected
+    assert _options_unordered(got) == _options_unordered(expected)
 
 
 def test_the_snapshot_covers_every_method_task_and_preset():
@@ -106,7 +117,7 @@ def test_the_snapshot_covers_every_method_task_and_preset():
 def test_structural_departures_as_in_the_snapshot():
     """Each method's fixed departures from its original code are the snapshot's."""
     from torchrl_cadm.training.config import structural_departures
-    from torchrl_cadm.training.methods import method_names
+    from torchrl_cadm.methods import method_names
 
     assert {m: structural_departures(m) for m in method_names()} == SNAPSHOT["structural_departures"]
 

@@ -22,7 +22,7 @@ from torchrl_cadm.modelfree import (
     make_conditioning,
     make_ppo_modules,
 )
-from torchrl_cadm.modelfree.config import PPO_DEFAULTS, resolve_ppo_config
+from torchrl_cadm.modelfree.config import ppo_defaults, resolve_ppo_config
 from torchrl_cadm.modelfree.build import build_ppo
 from torchrl_cadm.modelfree.ppo import noise_reuse, trainable_parameters, update
 from torchrl_cadm.modelfree.train import train_ppo
@@ -141,13 +141,17 @@ def test_bad_method_and_keys_error_with_the_valid_choices():
         resolve_ppo_config({"collector": {"frames_per_batch": 2001}})
 
 
-def test_recipe_yaml_mirrors_the_defaults():
+def test_recipe_config_composes_the_package_defaults_with_overrides():
+    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    yaml = OmegaConf.to_container(OmegaConf.load(os.path.join(ROOT, "recipes", "config", "ppo.yaml")))
-    yaml.pop("defaults")
-    yaml.pop("hydra")
-    assert yaml == PPO_DEFAULTS
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "recipes", "config"), version_base="1.3"):
+        cfg = OmegaConf.to_container(compose(config_name="ppo", overrides=["optim.lr=0.01", "env.task=cartpole"]))
+    cfg.pop("hydra", None)
+    expected = ppo_defaults()
+    expected["optim"]["lr"], expected["env"]["task"] = 0.01, "cartpole"
+    assert cfg == expected
+    assert resolve_ppo_config(cfg)["optim"]["lr"] == 0.01
 
 
 def test_running_normalizer_equals_the_statistics_of_all_rows():

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from torchrl_cadm.methods import method_names
-from torchrl_cadm.training import DEFAULTS, resolve_config, train
+from torchrl_cadm.training import resolve_config, train
+from torchrl_cadm.training.config import config_schema
 from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -193,14 +194,19 @@ def test_hydra_configs_match_the_schema_and_compose():
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
+    schema = config_schema()
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         for method in RECIPES:
-            cfg = OmegaConf.to_container(compose(config_name=method, overrides=["seed=3", "planner.horizon=4"]))
-            assert cfg["method"] == method and cfg["seed"] == 3
-            assert set(cfg) == set(DEFAULTS)
-            for group in ("protocol", "model", "planner"):
-                assert set(cfg[group]) == set(DEFAULTS[group]), group
-            assert resolve_config(cfg)["planner"]["horizon"] == 4
+            for task, preset in (("pendulum", "cpu"), ("halfcheetah", "cpu"), ("cartpole", "paper"), ("ant", "paper"),
+                                 ("pendulum", "tiny")):
+                overrides = [f"task={task}", f"preset={preset}", "seed=3", "planner.horizon=4"]
+                cfg = OmegaConf.to_container(compose(config_name=method, overrides=overrides), resolve=True)
+                cfg.pop("hydra", None)
+                assert set(cfg) == set(schema) and all(set(cfg[g]) == set(schema[g]) for g in ("protocol", "model"))
+                # what hydra composes from torchrl_cadm/conf is what the Python API resolves from the same files
+                expected = resolve_config({"task": task, "method": method, "preset": preset, "seed": 3,
+                                           "planner": {"horizon": 4}})
+                assert cfg == expected, (method, task, preset)
     assert set(RECIPES) <= set(method_names())
     for method in RECIPES:
         assert (ROOT / "recipes" / f"{method}.py").exists()

@@ -11,7 +11,7 @@ from test_recipes import _fake_run, _load_table1, eval_means, tiny
 
 from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.methods import get_method
-from torchrl_cadm.training import DEFAULTS, paper_departures, resolve_config, train
+from torchrl_cadm.training import paper_departures, resolve_config, train
 from torchrl_cadm.training.loop import _append_method_transforms, collect
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,13 +100,15 @@ def test_hydra_configs_compose_with_preset_options():
     from omegaconf import OmegaConf
 
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        tiny = {}
         for method in META:
-            cfg = OmegaConf.to_container(compose(config_name=method, overrides=["preset=tiny"]))
-            assert cfg["method"] == method and set(cfg) == set(DEFAULTS)
-            assert all(v is None for v in cfg["options"].values())  # null = the preset's value
-            resolved = resolve_config(cfg)
-            assert resolved["options"] == get_method(method).config_defaults["tiny"]["options"]
-        cfg = OmegaConf.to_container(compose(config_name="grbal", overrides=["options.inner_lr=0.5"]))
+            cfg = OmegaConf.to_container(compose(config_name=method, overrides=["preset=tiny"]), resolve=True)
+            cfg.pop("hydra", None)
+            assert cfg == resolve_config({"method": method, "preset": "tiny"})
+            tiny[method] = cfg["options"]
+        assert tiny["grbal"] == {"inner_lr": 0.03, "inner_steps": 1, "first_order": False, "activation": "relu"}
+        assert tiny["rebal"] == {"hidden_size": 16, "bptt_length": 100, "burn_in": 1}
+        cfg = OmegaConf.to_container(compose(config_name="grbal", overrides=["options.inner_lr=0.5"]), resolve=True)
         assert resolve_config(cfg)["options"]["inner_lr"] == 0.5
     for method in META:
         assert (ROOT / "recipes" / f"{method}.py").exists()

@@ -1,7 +1,20 @@
+# recipes/cadm_vanilla.py: every value is in torchrl_cadm/conf (model_based.yaml, preset/, method/cadm_vanilla.yaml, method_preset/).
+# Override any key on the command line, e.g.  python recipes/cadm_vanilla.py task=cartpole preset=paper seed=3
 defaults:
-  - common
+  - model_based
+  - override method: cadm_vanilla
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
   - _self_
 
-method: cadm_vanilla
+hydra:
+  searchpath:
+    - pkg://torchrl_cadm.conf
+  run:
+    dir: .
+  sweep:
+    dir: .
+    subdir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,13 +1,20 @@
+# recipes/grbal.py: every value is in torchrl_cadm/conf (model_based.yaml, preset/, method/grbal.yaml, method_preset/).
+# Override any key on the command line, e.g.  python recipes/grbal.py task=cartpole preset=paper seed=3
 defaults:
-  - common
+  - model_based
+  - override method: grbal
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
   - _self_
 
-method: grbal
-# null: the preset's value (torchrl_cadm/methods/meta_rl.py GRBAL_DEFAULTS); paper 1e-3, 1, false, relu
-options:
-  inner_lr: null      # adaptation SGD step size (cpu / tiny presets: 0.03)
-  inner_steps: null   # SGD steps per adaptation
-  first_order: null   # first-order MAML
-  activation: null    # relu | tanh | swish
+hydra:
+  searchpath:
+    - pkg://torchrl_cadm.conf
+  run:
+    dir: .
+  sweep:
+    dir: .
+    subdir: .
+  output_subdir: null
+  job:
+    chdir: false

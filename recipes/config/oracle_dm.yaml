@@ -1,7 +1,20 @@
+# recipes/oracle_dm.py: every value is in torchrl_cadm/conf (model_based.yaml, preset/, method/oracle_dm.yaml, method_preset/).
+# Override any key on the command line, e.g.  python recipes/oracle_dm.py task=cartpole preset=paper seed=3
 defaults:
-  - common
+  - model_based
+  - override method: oracle_dm
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
   - _self_
 
-method: oracle_dm
+hydra:
+  searchpath:
+    - pkg://torchrl_cadm.conf
+  run:
+    dir: .
+  sweep:
+    dir: .
+    subdir: .
+  output_subdir: null
+  job:
+    chdir: false

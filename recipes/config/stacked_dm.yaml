@@ -1,7 +1,20 @@
+# recipes/stacked_dm.py: every value is in torchrl_cadm/conf (model_based.yaml, preset/, method/stacked_dm.yaml, method_preset/).
+# Override any key on the command line, e.g.  python recipes/stacked_dm.py task=cartpole preset=paper seed=3
 defaults:
-  - common
+  - model_based
+  - override method: stacked_dm
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
   - _self_
 
-method: stacked_dm
+hydra:
+  searchpath:
+    - pkg://torchrl_cadm.conf
+  run:
+    dir: .
+  sweep:
+    dir: .
+    subdir: .
+  output_subdir: null
+  job:
+    chdir: false

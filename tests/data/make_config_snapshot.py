@@ -85,7 +85,7 @@ def grid_inputs() -> dict[str, dict[str, dict]]:
     from torchrl_cadm.envs import task_names
     from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
     from torchrl_cadm.training.config import PRESETS
-    from torchrl_cadm.training.methods import method_names
+    from torchrl_cadm.methods import method_names
 
     model_based = {f"{m} {t} {p}": {"task": t, "method": m, "preset": p}
                    for m in method_names() for t in task_names() for p in PRESETS}
@@ -101,7 +101,7 @@ def grid_inputs() -> dict[str, dict[str, dict]]:
 
 def snapshot() -> dict:
     from torchrl_cadm.training.config import structural_departures
-    from torchrl_cadm.training.methods import method_names
+    from torchrl_cadm.methods import method_names
 
     grid = grid_inputs()
     inputs = {"model_based": {**grid["model_based"], **{f"override: {k}": v for k, v in MODEL_BASED_OVERRIDES.items()}},

@@ -2,8 +2,8 @@
 
 Example:
     >>> from torchrl_cadm.methods import get_method
-    >>> get_method("cadm_pets").encoder, get_method("cadm_pets").ensemble_size
-    ('context', 5)
+    >>> get_method("cadm_pets").encoder, get_method("cadm_pets").backward
+    ('context', True)
 """
 
 from __future__ import annotations
@@ -66,10 +66,6 @@ def build_context_model(spec: MethodSpec, task, cfg: Mapping) -> MethodParts:
                        policy=make_policy(encoder, planner))
 
 
-# The original code's model fitting (younggyoseo/CaDM): run_pets.py fits Vanilla DM / PE-TS on one sample per
-# transition in batches of 32; run_cadm_pets.py fits CaDM on the M one-step samples of every (history, future) row
-# in batches of 256 samples (the shared ``paper`` preset: batch_unit "sample", batch_size 256).
-_BASELINE_PAPER = {"paper": {"protocol": {"batch_size": 32}}}
 _ROW_ZERO = ("loss-1: the first step of every episode (empty history) is trained on; the original's row builder "
              "masked row 0 of every path (the `-0 == 0` bug)")
 _STACKED = ("mod-5: Stacked DM is not in the released code (only an unused `use_stacking` flag of CaDM's graph "
@@ -77,15 +73,14 @@ _STACKED = ("mod-5: Stacked DM is not in the released code (only an unused `use_
             "with that row's stacked history")
 
 for _spec in (
-    MethodSpec("vanilla_dm", "Vanilla DM", build_context_model, config_defaults=_BASELINE_PAPER),
+    MethodSpec("vanilla_dm", "Vanilla DM", build_context_model),
     MethodSpec("stacked_dm", "Stacked DM", build_context_model, encoder="stacked",
                fixed_departures=(_STACKED, _ROW_ZERO)),
-    MethodSpec("pets", "PE-TS", build_context_model, ensemble_size=5, probabilistic=True,
-               config_defaults=_BASELINE_PAPER),
+    MethodSpec("pets", "PE-TS", build_context_model),
     MethodSpec("cadm_vanilla", "Vanilla + CaDM", build_context_model, encoder="context", backward=True,
                fixed_departures=(_ROW_ZERO,)),
-    MethodSpec("cadm_pets", "PE-TS + CaDM", build_context_model, ensemble_size=5, probabilistic=True,
-               encoder="context", backward=True, fixed_departures=(_ROW_ZERO,)),
+    MethodSpec("cadm_pets", "PE-TS + CaDM", build_context_model, encoder="context", backward=True,
+               fixed_departures=(_ROW_ZERO,)),
     # ours, not the paper's: Vanilla DM given the true, normalized physics; an upper bound for any learned context
     MethodSpec("oracle_dm", "Oracle DM (ours)", build_context_model, encoder="oracle",
                fixed_departures=("rec-11: not a method of the paper or of the original code (the oracle bound)",)),

@@ -20,8 +20,9 @@ the planner change:
   gets the tracker's recurrent-state primer.
 
 Method-specific settings live in the ``options`` group (``python recipes/grbal.py options.inner_lr=0.01``);
-:data:`GRBAL_OPTIONS` / :data:`REBAL_OPTIONS` list them with their checks, and the presets' values are in
-:data:`GRBAL_DEFAULTS` / :data:`REBAL_DEFAULTS` (see ``docs/recipes.md`` for why each was chosen).
+:data:`GRBAL_OPTIONS` / :data:`REBAL_OPTIONS` list them with their checks; their values are in
+``torchrl_cadm/conf/method/{grbal,rebal}.yaml`` and, per preset, ``conf/method_preset/`` (see ``docs/recipes.md``
+for why each was chosen).
 
 Example:
     >>> from torchrl_cadm.training import resolve_config
@@ -49,7 +50,7 @@ from torchrl_cadm.modules.rebal import ReBALDynamics, ReBALStateTracker
 from torchrl_cadm.objectives.grbal_loss import GrBALLoss
 from torchrl_cadm.objectives.rebal_loss import ReBALLoss
 
-__all__ = ["GRBAL_DEFAULTS", "GRBAL_DEPARTURES", "GRBAL_OPTIONS", "REBAL_DEFAULTS", "REBAL_DEPARTURES", "REBAL_OPTIONS",
+__all__ = ["GRBAL_DEPARTURES", "GRBAL_OPTIONS", "REBAL_DEPARTURES", "REBAL_OPTIONS",
            "build_grbal", "build_rebal"]
 
 
@@ -92,34 +93,6 @@ REBAL_OPTIONS = {
     "bptt_length": _int_at_least(1),  # truncated-BPTT chunk (steps)
     "burn_in": _int_at_least(0),  # leading steps of each training segment left out of the loss
 }
-
-_GRBAL_PAPER = {"inner_lr": 1e-3, "inner_steps": 1, "first_order": False, "activation": "relu"}
-_REFERENCE_PLANNER = {"type": "rs", "candidates": 500, "horizon": 10}  # learning_to_adapt's run scripts
-
-#: Per-preset config values of ``grbal`` (over the shared presets). ``M = K = 16`` in every preset but ``tiny``.
-GRBAL_DEFAULTS = {
-    # meta-batch 10 of random 2M windows, N / (2M * 10) meta-steps per epoch, up to 100 epochs (run_grbal.py)
-    "paper": {"options": _GRBAL_PAPER, "protocol": {"batch_size": 10, "batch_unit": "window", "epochs": 100},
-              "model": {"hidden": [512, 512, 512], "history_length": 16, "future_length": 16},
-              "planner": _REFERENCE_PLANNER},
-    # inner lr 1e-3 barely moves a 3x64 model's predictions on Pendulum; 0.03 adapts visibly (docs/recipes.md)
-    "cpu": {"options": {**_GRBAL_PAPER, "inner_lr": 0.03}, "model": {"history_length": 16, "future_length": 16}},
-    "tiny": {"options": {**_GRBAL_PAPER, "inner_lr": 0.03}},
-}
-#: Per-preset config values of ``rebal``. ``model.future_length`` is the training segment length ``T`` of
-#: ``batch_unit="segment"`` (unused by ``"episode"``: whole episodes).
-REBAL_DEFAULTS = {
-    # 10 whole paths per update from a zero state, every step in the loss, up to 50 epochs (run_rebal.py)
-    "paper": {"options": {"hidden_size": 256, "bptt_length": 100, "burn_in": 0},
-              "protocol": {"batch_size": 10, "lr": 0.01, "batch_unit": "episode", "epochs": 50},
-              "model": {"future_length": 100},
-              "planner": _REFERENCE_PLANNER},
-    # the paper's lr 0.01 (1e-3 fits the LSTM far slower than the MLPs of the other methods in 40 epochs)
-    "cpu": {"options": {"hidden_size": 64, "bptt_length": 100, "burn_in": 10}, "protocol": {"lr": 0.01},
-            "model": {"future_length": 50}},
-    "tiny": {"options": {"hidden_size": 16, "bptt_length": 100, "burn_in": 1}},
-}
-
 
 def _check_options(cfg: Mapping, checks: Mapping[str, Callable]) -> None:
     options = cfg["options"] or {}
@@ -226,7 +199,7 @@ REBAL_DEPARTURES = (
     "(learning_to_adapt: the mean of per-chunk means, the same when all paths are as long, a multiple of 100 steps)",
 )
 
-register_method(MethodSpec("grbal", "GrBAL", build_grbal, config_defaults=GRBAL_DEFAULTS, validate=validate_grbal,
+register_method(MethodSpec("grbal", "GrBAL", build_grbal, validate=validate_grbal,
                            batch_units=("segment", "window"), fixed_departures=GRBAL_DEPARTURES))
-register_method(MethodSpec("rebal", "ReBAL", build_rebal, config_defaults=REBAL_DEFAULTS, validate=validate_rebal,
+register_method(MethodSpec("rebal", "ReBAL", build_rebal, validate=validate_rebal,
                            batch_units=("segment", "episode"), fixed_departures=REBAL_DEPARTURES))

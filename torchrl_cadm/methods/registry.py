@@ -55,12 +55,12 @@ class MethodSpec:
         name: registry name (also the recipe script's name).
         label: the row name in the paper's Table 1.
         build: ``build(spec, task, cfg) -> MethodParts``.
-        ensemble_size: default number of ensemble members.
-        probabilistic: default probabilistic (Gaussian NLL) members.
         encoder: ``"context"`` (CaDM), ``"stacked"`` (Stacked DM), ``"oracle"`` (the true physics,
             :class:`~torchrl_cadm.modules.PhysicsContext`) or ``None``.
         backward: whether the loss has CaDM's backward terms.
-        config_defaults: per-preset config overrides of this method (``{preset: {group: {key: value}}}``).
+        config_defaults: per-preset config values of a method registered from outside the package
+            (``{preset: {group: {key: value}}}``, applied after the shared layers); the shipped methods keep theirs in
+            ``torchrl_cadm/conf/method/`` and ``conf/method_preset/``.
         validate: ``None`` or ``validate(cfg)``, called on the resolved config before any work; raises a
             :class:`ValueError` naming the bad value (e.g. an unknown ``options`` key).
         batch_units: the ``protocol.batch_unit`` values its loss supports (see
@@ -73,8 +73,6 @@ class MethodSpec:
     name: str
     label: str
     build: Callable[["MethodSpec", object, Mapping], MethodParts]
-    ensemble_size: int = 1
-    probabilistic: bool = False
     encoder: str | None = None
     backward: bool = False
     config_defaults: Mapping = field(default_factory=dict)

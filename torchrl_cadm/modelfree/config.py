@@ -1,7 +1,7 @@
 """The PPO recipe's configuration: schema and defaults, the paper's values, and validation before any work.
 
-A config is a nested dict (what hydra gives after ``OmegaConf.to_container``; ``recipes/config/ppo.yaml`` mirrors
-:data:`PPO_DEFAULTS`) with top-level ``method, seed, device, resume, run_dir, logger, progress, threads`` (the
+A config is a nested dict (what hydra gives after ``OmegaConf.to_container``; every key and its default is in
+``torchrl_cadm/conf/model_free.yaml``) with top-level ``method, seed, device, resume, run_dir, logger, progress, threads`` (the
 model-based recipes' names) and the groups ``env``, ``collector``, ``optim``, ``loss``, ``networks``,
 ``context`` and ``eval`` (TorchRL sota-implementations style). The defaults are the paper's except
 ``collector.total_frames`` (200k, a laptop budget; the paper trains 5M frames, 0.5M on CartPole) and
@@ -15,37 +15,18 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Mapping
-from typing import Any
 
+from omegaconf import OmegaConf
+
+from torchrl_cadm import conf
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
-from torchrl_cadm.training.config import merge_config
 
 #: the row of each method in the paper's Table 2
 METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC",
                  "ppo_ep": "PPO + EP"}
-
-PPO_DEFAULTS: dict[str, Any] = {
-    "method": "ppo",
-    "seed": 0,
-    "device": "cpu",
-    "resume": None,  # a run directory: continue it from its last checkpoint
-    "run_dir": None,  # default runs/<method>-<task>-s<seed>-<time>
-    "logger": "csv",
-    "progress": True,
-    "threads": 1,
-    "env": {"task": "pendulum", "num_envs": 10, "history_length": 10, "max_episode_steps": None},
-    "collector": {"frames_per_batch": 2000, "total_frames": 200_000},
-    "optim": {"lr": 5e-4, "epochs": 8, "minibatches": 4, "max_grad_norm": 0.5, "anneal": True, "eps": 1e-5},
-    "loss": {"gamma": 0.99, "lmbda": 0.95, "entropy_coeff": 0.01, "clip_epsilon": 0.2, "critic_coeff": 0.25,
-             "clip_value": True, "normalize_advantage": True, "scale_rewards": True},
-    "networks": {"hidden": [64, 64], "normalize_observations": True},
-    "context": {"cadm_run_dir": None, "pc_latent_dim": 10, "pc_hidden": [256, 128, 64], "pc_beta": 0.5,
-                "ep_probe_frames": 100_000, "ep_model_hidden": [200, 200, 200, 200]},
-    "eval": {"every_frames": 10_000, "episodes_per_corner": 5, "regimes": ["train", "moderate", "extreme"],
-             "seed": 12345},
-}
 
 # the paper's protocol (supplementary "Training Details"), where it says something
 _PAPER = {
@@ -65,8 +46,19 @@ def paper_total_frames(task: str) -> int:
     return 500_000 if task == "cartpole" else 5_000_000
 
 
+def ppo_defaults() -> dict:
+    """Every key of a PPO config with its default (``torchrl_cadm/conf/model_free.yaml``)."""
+    return OmegaConf.to_container(conf.load("model_free.yaml"))
+
+
 def _merge(base: dict, update: Mapping) -> dict:
-    return merge_config(base, update, skip_none=False)
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
 
 
 def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
@@ -90,15 +82,16 @@ def _int_at_least(value, name: str, minimum: int = 1) -> None:
 
 
 def resolve_ppo_config(cfg: Mapping | None = None) -> dict:
-    """Fill ``cfg`` from :data:`PPO_DEFAULTS` and validate it.
+    """Fill ``cfg`` from :func:`ppo_defaults` and validate it.
 
     Raises:
         ValueError: on an unknown key or method, or a bad value, naming the valid choices.
     """
     cfg = dict(cfg or {})
     cfg.pop("hydra", None)
-    _check_keys(cfg, PPO_DEFAULTS)
-    out = _merge(PPO_DEFAULTS, cfg)
+    defaults = ppo_defaults()
+    _check_keys(cfg, defaults)
+    out = _merge(defaults, cfg)
     validate_ppo_config(out)
     return out
 

@@ -8,7 +8,6 @@ Example:
 
 from torchrl_cadm.training.checkpoint import UnsafeCheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from torchrl_cadm.training.config import (
-    DEFAULTS,
     PRESETS,
     paper_departures,
     resolve_config,
@@ -23,7 +22,6 @@ from torchrl_cadm.training.report import format_table, summarize_run
 
 __all__ = [
     "BATCH_UNITS",
-    "DEFAULTS",
     "FitResult",
     "UnsafeCheckpointError",
     "PRESETS",

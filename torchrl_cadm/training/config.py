@@ -2,9 +2,11 @@
 
 A recipe config is a nested dict (what hydra gives after ``OmegaConf.to_container``) with top-level keys
 ``task``, ``method``, ``seed``, ``device``, ``preset``, ``resume``, ``run_dir``, ``logger``, ``progress`` and
-the groups ``protocol``, ``model`` and ``planner``. A ``None`` inside a group means "take the preset's value";
-:func:`resolve_config` fills those in layers (preset, then the method's own defaults, then what the user set)
-and :func:`validate_config` checks every value, raising a :class:`ValueError` that names the valid choices.
+the groups ``protocol``, ``model``, ``planner`` and ``options``. Every value lives in the YAML of
+``torchrl_cadm/conf`` (``model_based.yaml``, then ``preset/``, ``method/`` and ``method_preset/``, the same files the
+recipes' hydra configs compose); :func:`resolve_config` merges those layers, then what the user set (a ``None``
+inside a group means "the preset's value"), and :func:`validate_config` checks every value, raising a
+:class:`ValueError` that names the valid choices.
 
 Presets:
     - ``paper``: the paper's protocol exactly (20 iterations of 10 episodes, iteration 0 with random actions,
@@ -28,10 +30,11 @@ from __future__ import annotations
 import copy
 import os
 from collections.abc import Mapping
-from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 
+from torchrl_cadm import conf
 from torchrl_cadm.methods import get_method
 
 PRESETS = ("paper", "cpu", "tiny")
@@ -39,150 +42,25 @@ LOGGERS = ("csv", "tensorboard", "wandb", "none")
 PLANNER_TYPES = ("auto", "rs", "cem")
 CLASSIC_TASKS = ("cartpole", "pendulum")
 
-#: Every key a recipe config may hold; ``None`` in a group means "from the preset".
-DEFAULTS: dict[str, Any] = {
-    "task": "pendulum",
-    "method": "cadm_pets",
-    "seed": 0,
-    "device": "cpu",
-    "preset": "cpu",
-    "resume": None,
-    "run_dir": None,
-    "logger": "csv",
-    "progress": True,
-    "threads": 1,  # torch.set_num_threads (None: torch's default); 1 is fastest for these sizes on a busy CPU
-    "protocol": {
-        "iterations": None,  # including iteration 0 (random actions)
-        "episodes_per_iteration": None,
-        "num_envs": None,  # collection envs stepped together
-        "random_first_iteration": None,
-        "epochs": None,
-        "batch_size": None,  # units (batch_unit) per member per step
-        "batch_unit": None,  # segment | sample | window | episode (torchrl_cadm.training.fit.BATCH_UNITS)
-        "lr": None,
-        "valid_fraction": None,
-        "eval_episodes_per_corner": None,
-        "eval_every": None,
-        "eval_regimes": None,
-        "eval_seed": None,  # fixed evaluation seed (the same episodes after every iteration)
-        "max_episode_steps": None,  # None: the task's episode length
-        "fit_precision": None,  # fp32 | bf16 | tf32 (torchrl_cadm.precision)
-    },
-    "model": {
-        "hidden": None,
-        "encoder_hidden": None,
-        "context_dim": None,
-        "history_length": None,  # K
-        "future_length": None,  # M
-        "beta": None,
-        "ensemble_size": None,
-        "probabilistic": None,
-    },
-    "planner": {
-        "type": None,  # auto | rs | cem
-        "candidates": None,
-        "horizon": None,
-        "particles": None,
-        "elites": None,
-        "cem_iterations": None,
-        "compile": None,  # torch.compile the imagined trajectory (speed only)
-        "alpha": None,
-        "precision": None,  # fp32 | bf16 | tf32 (torchrl_cadm.precision)
-    },
-    # free-form, method-specific settings (e.g. GrBAL's inner learning rate); each method checks its own
-    "options": {},
-}
-
-_PAPER = {
-    "protocol": {
-        "iterations": 20,
-        "episodes_per_iteration": 10,
-        "num_envs": 10,
-        "random_first_iteration": True,
-        "epochs": 5,
-        "batch_size": 256,
-        "batch_unit": "sample",  # the original's fit: one-step samples; GrBAL / ReBAL override it
-        "lr": 1e-3,
-        "valid_fraction": 0.1,
-        "eval_episodes_per_corner": 10,
-        "eval_every": 1,
-        "eval_regimes": ["train", "moderate", "extreme"],
-        "eval_seed": 12345,
-        "max_episode_steps": None,
-        "fit_precision": "fp32",
-    },
-    "model": {
-        "hidden": [200, 200, 200, 200],
-        "encoder_hidden": [256, 128, 64],
-        "context_dim": 10,
-        "history_length": 10,
-        "future_length": 10,
-        "beta": 0.5,
-    },
-    "planner": {"type": "auto", "horizon": 30, "elites": 50, "cem_iterations": 5, "alpha": 0.1, "compile": False,
-                "precision": "fp32"},
-}
-
-# What ``cpu`` and ``tiny`` change relative to ``paper`` (everything else is the paper's value).
-_SCALED = {
-    "cpu": {
-        "protocol": {
-            "iterations": 6,
-            "episodes_per_iteration": 4,
-            "num_envs": 4,
-            "epochs": 40,
-            "batch_size": 64,
-            "batch_unit": "segment",
-            "eval_episodes_per_corner": 5,
-        },
-        "model": {"hidden": [64, 64, 64], "encoder_hidden": [64, 32]},
-        "planner": {"candidates": 100, "horizon": 15, "elites": 20, "cem_iterations": 3, "particles_per_member": 1},
-    },
-    "tiny": {
-        "protocol": {
-            "iterations": 2,
-            "episodes_per_iteration": 1,
-            "num_envs": 1,
-            "epochs": 1,
-            "batch_size": 16,
-            "batch_unit": "segment",
-            "eval_episodes_per_corner": 1,
-            "eval_regimes": ["train", "moderate"],
-            "max_episode_steps": 20,
-        },
-        "model": {"hidden": [16, 16], "encoder_hidden": [16], "context_dim": 4, "history_length": 3,
-                  "future_length": 3},
-        "planner": {"candidates": 8, "horizon": 3, "elites": 4, "cem_iterations": 2, "particles_per_member": 1},
-    },
-}
+GROUPS = ("protocol", "model", "planner", "options")
 
 
-# ``cpu`` on the MuJoCo / dm_control tasks (1000-step episodes), on top of ``_SCALED["cpu"]``: sized for one run
-# (Vanilla DM, Vanilla + CaDM, oracle) in about 40 minutes of one core of the slow AVX2 machines (measured on
-# HalfCheetah: 12-21 min, two runs side by side; see docs/recipes.md). It
-# keeps what the paper's claim rests on (the 4x200 model, the 256-128-64 encoder, K = M = 10, beta = 0.5, the
-# parameter sets, whole 1000-step episodes) and scales the data (5 iterations x 2 episodes), the fit, the planner
-# (the ``cpu`` CEM: 100 candidates, horizon 15, 3 iterations) and the evaluation (1 episode per corner, after
-# iterations 0, 2 and 4).
-_SCALED_LONG_EPISODES = {
-    "cpu": {
-        "protocol": {"iterations": 5, "episodes_per_iteration": 2, "num_envs": 2, "epochs": 20,
-                     "eval_episodes_per_corner": 1, "eval_every": 2},
-        "model": {"hidden": _PAPER["model"]["hidden"], "encoder_hidden": _PAPER["model"]["encoder_hidden"]},
-    },
-}
+def _per_task(classic, other, *, _root_):
+    """``${cadm.per_task:A,B}``: ``A`` on the classic tasks (:data:`CLASSIC_TASKS`), ``B`` on the others."""
+    return classic if _root_.task in CLASSIC_TASKS else other
 
 
-def merge_config(base: dict, update: Mapping, *, skip_none: bool) -> dict:
-    out = copy.deepcopy(base)
-    for key, value in update.items():
-        if skip_none and value is None:
-            continue
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = merge_config(out[key], value, skip_none=skip_none)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
+OmegaConf.register_new_resolver("cadm.per_task", _per_task, replace=True)
+
+
+def config_schema() -> dict:
+    """Every key of a model-based config with the paper's values, unresolved (``torchrl_cadm/conf/model_based.yaml``).
+
+    Example:
+        >>> sorted(config_schema()["model"])[:3]
+        ['beta', 'context_dim', 'encoder_hidden']
+    """
+    return OmegaConf.to_container(conf.load("model_based.yaml"), resolve=False)
 
 
 def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
@@ -202,41 +80,38 @@ def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
 
 
 def preset_values(preset: str, task: str, method: str) -> dict:
-    """The values ``preset`` gives ``method`` on ``task`` (before the user's overrides).
+    """The complete config ``preset`` gives ``method`` on ``task`` before the user's values.
+
+    The layers of ``torchrl_cadm/conf``, in order: ``model_based.yaml`` (the paper's values),
+    ``preset/<preset>.yaml``, ``method/<method>.yaml``, ``method_preset/<method>_<preset>.yaml``; then, for a
+    method registered with its own values, ``MethodSpec.config_defaults[preset]``.
 
     Args:
         preset: one of :data:`PRESETS`.
-        task: a registered task name (decides random shooting vs CEM in the ``paper`` preset).
-        method: a registered method name (its ensemble size, probabilistic flag and particles).
+        task: a registered task name (it picks the classic or the 1000-step values).
+        method: a registered method name.
+
+    Example:
+        >>> preset_values("paper", "halfcheetah", "cadm_pets")["planner"]["particles"]
+        20
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
     spec = get_method(method)
-    values = merge_config(_PAPER, {"model": {"ensemble_size": spec.ensemble_size, "probabilistic": spec.probabilistic}},
-                    skip_none=False)
-    classic = task in CLASSIC_TASKS
-    per_member = _paper_particles_per_member(spec)
-    values["planner"].update(type="rs" if classic else "cem", candidates=1000 if classic else 200)
-    if preset != "paper":
-        scaled = copy.deepcopy(_SCALED[preset])
-        per_member = scaled["planner"].pop("particles_per_member")
-        values = merge_config(values, scaled, skip_none=False)
-        if not classic and preset in _SCALED_LONG_EPISODES:
-            values = merge_config(values, _SCALED_LONG_EPISODES[preset], skip_none=False)
-    values["planner"]["particles"] = spec.ensemble_size * per_member if spec.probabilistic else 1
-    values = merge_config(values, spec.config_defaults.get(preset, {}), skip_none=False)
-    return values
-
-
-def _paper_particles_per_member(spec) -> int:  # 20 particles over 5 members in the paper
-    return 20 // spec.ensemble_size if spec.probabilistic else 1
+    layers = [conf.load(name) for name in ("model_based.yaml", f"preset/{preset}.yaml", f"method/{method}.yaml",
+                                            f"method_preset/{method}_{preset}.yaml")]
+    merged = OmegaConf.merge(*(layer for layer in layers if layer is not None),
+                             {"method": method, "preset": preset, **spec.config_defaults.get(preset, {})})
+    merged.task = task
+    return OmegaConf.to_container(merged, resolve=True)
 
 
 def resolve_config(cfg: Mapping | None = None) -> dict:
     """Fill every ``None`` of ``cfg`` from its preset and method; check the keys and values.
 
     Args:
-        cfg: a (possibly partial) recipe config; missing keys take :data:`DEFAULTS`.
+        cfg: a (possibly partial) recipe config; a missing key, or ``None`` inside a group, takes the value of the
+            preset and method (:func:`preset_values`).
 
     Returns:
         a complete, validated config (a new dict).
@@ -246,16 +121,18 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
     """
     cfg = dict(cfg or {})
     cfg.pop("hydra", None)
-    _check_keys(cfg, DEFAULTS)
-    user = merge_config(DEFAULTS, cfg, skip_none=False)
+    schema = config_schema()
+    _check_keys(cfg, schema)
+    top = {key: cfg.get(key, schema[key]) for key in schema if key not in GROUPS}
     for key, choices in (("preset", PRESETS), ("logger", LOGGERS)):
-        if user[key] not in choices:
-            raise ValueError(f"unknown {key} {user[key]!r}; valid {key}s: {', '.join(choices)}")
-    _check_task_and_method(user["task"], user["method"])
-    resolved = merge_config(user, preset_values(user["preset"], user["task"], user["method"]), skip_none=False)
-    resolved = merge_config(resolved, {g: user[g] for g in ("protocol", "model", "planner", "options")}, skip_none=True)
+        if top[key] not in choices:
+            raise ValueError(f"unknown {key} {top[key]!r}; valid {key}s: {', '.join(choices)}")
+    _check_task_and_method(top["task"], top["method"])
+    resolved = {**preset_values(top["preset"], top["task"], top["method"]), **copy.deepcopy(top)}
+    for group in GROUPS:
+        resolved[group].update({k: copy.deepcopy(v) for k, v in (cfg.get(group) or {}).items() if v is not None})
     if resolved["planner"]["type"] == "auto":
-        resolved["planner"]["type"] = "rs" if user["task"] in CLASSIC_TASKS else "cem"
+        resolved["planner"]["type"] = "rs" if top["task"] in CLASSIC_TASKS else "cem"
     validate_config(resolved)
     return resolved
 
@@ -381,9 +258,7 @@ def paper_departures(cfg: Mapping) -> list[str]:
         >>> paper_departures(resolve_config({"task": "pendulum", "method": "vanilla_dm", "preset": "paper"}))
         []
     """
-    paper = merge_config(dict(cfg), preset_values("paper", cfg["task"], cfg["method"]), skip_none=False)
-    if paper["planner"]["type"] == "auto":
-        paper["planner"]["type"] = "rs" if cfg["task"] in CLASSIC_TASKS else "cem"
+    paper = preset_values("paper", cfg["task"], cfg["method"])
     out = []
     for group in ("protocol", "model", "planner", "options"):
         for key, value in (cfg.get(group) or {}).items():

@@ -1,0 +1,3 @@
+# @package _global_
+options:
+  inner_lr: 0.03

@@ -1,0 +1,4 @@
+# @package _global_
+options:
+  hidden_size: 16
+  burn_in: 1

@@ -46,7 +46,7 @@ sys.path.insert(0, HERE)
 from _meta import run_metadata  # noqa: E402
 from _sections import build_tables, format_cell, legend, run_provenance, section_markdown, write_outputs  # noqa: E402
 
-from torchrl_cadm.training.config import paper_departures, resolve_config  # noqa: E402
+from torchrl_cadm.training.config import RENAMED_KEYS, paper_departures, resolve_config  # noqa: E402
 from torchrl_cadm.methods import get_method  # noqa: E402
 from torchrl_cadm.training.published import TABLE1  # noqa: E402
 
@@ -108,8 +108,11 @@ def load_runs(files: list[str]) -> list[tuple[str, dict]]:
 
 
 def _setting(departure: str) -> str:
-    """``"protocol.epochs=40"`` of ``"protocol.epochs=40 (paper: 5)"``: what the run set, whatever the paper's value."""
-    return departure.split(" (paper:")[0]
+    """``"protocol.epochs=40"`` of ``"protocol.epochs=40 (paper: 5)"``: what the run set, whatever the paper's value
+    (a key renamed since the run was made under today's name, so that the same protocol groups together)."""
+    setting = departure.split(" (paper:")[0]
+    key, sep, value = setting.partition("=")
+    return RENAMED_KEYS.get(key, key) + sep + value
 
 
 def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = False,

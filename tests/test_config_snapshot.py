@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from torchrl_cadm.training.config import RENAMED_KEYS  # the keys renamed since the snapshot was written
+
 DATA = Path(__file__).resolve().parent / "data"
 
-#: ``{"old.dotted.key": "new.dotted.key"}``: keys renamed since the snapshot was written
-RENAMED_KEYS: dict[str, str] = {}
 
 _MISSING = object()
 

@@ -151,7 +151,7 @@ def test_recipe_planner_compile_setting_reaches_the_planner(kind):
 
     task = "pendulum"
     model = CaDMWorldModel(task, context_dim=2, hidden=(8,))
-    cfg = {"type": kind, "horizon": 3, "candidates": 8, "particles": 1, "elites": 2, "cem_iterations": 2,
+    cfg = {"type": kind, "horizon": 3, "num_candidates": 8, "particles": 1, "elites": 2, "cem_iterations": 2,
            "alpha": 0.1}
     assert not build_planner(model, get_task(task), cfg).compile  # default: eager
     assert build_planner(model, get_task(task), {**cfg, "compile": True}).compile

@@ -162,8 +162,8 @@ def test_presets_paper_protocol_values():
         assert p["random_first_iteration"] and p["eval_every"] == 1 and p["eval_episodes_per_corner"] == 10
         assert cfg["planner"]["horizon"] == 30 and cfg["planner"]["particles"] == 20
         assert cfg["model"]["ensemble_size"] == 5 and cfg["model"]["probabilistic"]
-    assert (classic["planner"]["type"], classic["planner"]["candidates"]) == ("rs", 1000)
-    assert (mujoco["planner"]["type"], mujoco["planner"]["candidates"]) == ("cem", 200)
+    assert (classic["planner"]["type"], classic["planner"]["num_candidates"]) == ("rs", 1000)
+    assert (mujoco["planner"]["type"], mujoco["planner"]["num_candidates"]) == ("cem", 200)
     vanilla = resolve_config({"task": "pendulum", "method": "cadm_vanilla", "preset": "paper"})
     assert vanilla["planner"]["particles"] == 1 and vanilla["model"]["ensemble_size"] == 1
     assert vanilla["model"]["history_length"] == vanilla["model"]["future_length"] == 10
@@ -179,14 +179,14 @@ def test_cpu_preset_on_mujoco_keeps_what_the_claim_rests_on():
         p = cpu["protocol"]
         assert (p["iterations"], p["episodes_per_iteration"], p["eval_episodes_per_corner"], p["eval_every"]) == (
             5, 2, 1, 2) and p["max_episode_steps"] is None, task
-        assert (cpu["planner"]["type"], cpu["planner"]["candidates"], cpu["planner"]["horizon"]) == ("cem", 100, 15)
+        assert (cpu["planner"]["type"], cpu["planner"]["num_candidates"], cpu["planner"]["horizon"]) == ("cem", 100, 15)
     classic = resolve_config({"task": "pendulum", "method": "cadm_vanilla", "preset": "cpu"})
     assert classic["model"]["hidden"] == [64, 64, 64] and classic["protocol"]["iterations"] == 6
 
 
 def test_user_values_override_presets():
-    cfg = resolve_config({"preset": "paper", "planner": {"candidates": 7, "elites": 3}, "model": {"hidden": [8]}})
-    assert cfg["planner"]["candidates"] == 7 and cfg["model"]["hidden"] == [8]
+    cfg = resolve_config({"preset": "paper", "planner": {"num_candidates": 7, "elites": 3}, "model": {"hidden": [8]}})
+    assert cfg["planner"]["num_candidates"] == 7 and cfg["model"]["hidden"] == [8]
     assert cfg["protocol"]["iterations"] == 20
 
 

@@ -88,7 +88,7 @@ def test_paper_presets_are_the_reference_settings():
     r = resolve_config({"task": "pendulum", "method": "rebal", "preset": "paper"})
     assert r["options"]["hidden_size"] == 256 and r["options"]["bptt_length"] == 100 and r["protocol"]["lr"] == 0.01
     for cfg in (g, r):  # random shooting 500 x horizon 10 (learning_to_adapt), also on MuJoCo
-        assert (cfg["planner"]["type"], cfg["planner"]["candidates"], cfg["planner"]["horizon"]) == ("rs", 500, 10)
+        assert (cfg["planner"]["type"], cfg["planner"]["num_candidates"], cfg["planner"]["horizon"]) == ("rs", 500, 10)
         assert paper_departures(cfg) == []
     cpu = resolve_config({"task": "pendulum", "method": "grbal", "options": {"inner_steps": 2}})
     assert cpu["options"]["inner_lr"] == 0.03 and cpu["options"]["inner_steps"] == 2  # preset, then the user

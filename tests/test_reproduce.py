@@ -13,10 +13,9 @@ from pathlib import Path
 import pytest
 
 from torchrl_cadm.metadata import cpu_info
+from torchrl_cadm.training.config import upgrade_config
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
-#: config keys added after the committed runs were made, with the values the code used before they existed
-ADDED_KEYS = {("protocol", "fit_precision"): "fp32", ("planner", "precision"): "fp32"}
 TIMING_KEYS = ("time_s", "update_s")
 
 
@@ -31,11 +30,9 @@ def committed_run(relpath: str) -> dict:
 
 
 def rerun_config(run: dict, run_dir: Path) -> dict:
-    """The run's saved config with the keys added since filled in, in ``run_dir``, without progress bars."""
-    cfg = json.loads(json.dumps(run["config"]))
-    for (group, key), value in ADDED_KEYS.items():
-        if group in cfg and key not in cfg[group]:
-            cfg[group][key] = value
+    """The run's saved config in today's keys (renamed, added ones filled in), in ``run_dir``, without progress
+    bars."""
+    cfg = upgrade_config(json.loads(json.dumps(run["config"])))
     return {**cfg, "run_dir": str(run_dir), "progress": False}
 
 

@@ -47,7 +47,7 @@ model:
 
 planner:
   type: ${cadm.per_task:rs,cem}           # rs | cem | auto (rs on the classic tasks, cem elsewhere)
-  candidates: ${cadm.per_task:1000,200}
+  num_candidates: ${cadm.per_task:1000,200}
   horizon: 30
   particles: 1
   elites: 50                    # cem

@@ -23,7 +23,7 @@ def build_planner(world_model: nn.Module, task, planner_cfg: Mapping, *, per_mem
         device: the planner's device.
     """
     env = DynamicsModelEnv(world_model, task, per_member_context=per_member_context, device=device)
-    common = dict(planning_horizon=planner_cfg["horizon"], num_candidates=planner_cfg["candidates"],
+    common = dict(planning_horizon=planner_cfg["horizon"], num_candidates=planner_cfg["num_candidates"],
                   num_particles=planner_cfg["particles"], compile=bool(planner_cfg.get("compile", False)),
                   precision=planner_cfg.get("precision") or "fp32")
     if planner_cfg["type"] == "rs":

@@ -2,7 +2,7 @@
 
 Each recipe is a few lines: ``main = hydra_main("cadm_pets", __file__)``. The config is
 ``recipes/config/<method>.yaml`` (which composes ``torchrl_cadm/conf``); every key can be overridden on the
-command line (``task=cartpole seed=3 preset=paper planner.candidates=500``), hydra multirun works
+command line (``task=cartpole seed=3 preset=paper planner.num_candidates=500``), hydra multirun works
 (``-m seed=0,1,2``), also through hydra's launcher plugins (``-m hydra/launcher=joblib_cpu``; see
 ``recipes/config/hydra/launcher/`` and ``docs/scaling.md``). A bad value stops the run before any work with a
 one-line message (exit code 2); Ctrl-C stops it after saving (exit code 130).

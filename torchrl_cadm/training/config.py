@@ -205,13 +205,13 @@ def validate_config(cfg: Mapping) -> None:
                                           f"{', '.join(PLANNER_TYPES)}")
     _require(not (pl["type"] == "cem" and task.discrete), f"planner.type 'cem' needs continuous actions; "
                                                          f"{task.name} is discrete: use 'rs'")
-    for key in ("candidates", "horizon", "particles", "cem_iterations"):
+    for key in ("num_candidates", "horizon", "particles", "cem_iterations"):
         _positive_int(cfg, "planner", key)
     _positive_int(cfg, "planner", "elites")
     _require(pl["particles"] % m["ensemble_size"] == 0, f"planner.particles ({pl['particles']}) must be a "
              f"multiple of model.ensemble_size ({m['ensemble_size']})")
-    _require(pl["elites"] <= pl["candidates"], f"planner.elites ({pl['elites']}) must not exceed planner.candidates "
-                                               f"({pl['candidates']})")
+    _require(pl["elites"] <= pl["num_candidates"], f"planner.elites ({pl['elites']}) must not exceed "
+                                                   f"planner.num_candidates ({pl['num_candidates']})")
     _require(0.0 <= float(pl["alpha"]) < 1.0, f"planner.alpha must be in [0, 1), got {pl['alpha']!r}")
     _require(isinstance(pl["compile"], bool), f"planner.compile must be true or false, got {pl['compile']!r}")
     from torchrl_cadm.precision import check_precision
@@ -240,6 +240,33 @@ def episode_length(cfg: Mapping) -> int:
     from torchrl_cadm.envs.base import episode_steps
 
     return episode_steps(cfg["task"], cfg["protocol"]["max_episode_steps"])
+
+
+#: keys renamed since runs were first saved: ``{old dotted key: new dotted key}``
+RENAMED_KEYS = {"planner.candidates": "planner.num_candidates"}
+#: keys added since runs were first saved, with the value the code used before the key existed
+ADDED_KEYS = {"protocol.fit_precision": "fp32", "planner.precision": "fp32"}
+
+
+def upgrade_config(saved: Mapping) -> dict:
+    """A model-based config saved by an older version, in today's keys: :data:`RENAMED_KEYS` renamed and
+    :data:`ADDED_KEYS` filled with the value that version used (a PPO config is returned unchanged).
+
+    Example:
+        >>> upgrade_config({"planner": {"candidates": 100}, "protocol": {}})
+        {'planner': {'num_candidates': 100, 'precision': 'fp32'}, 'protocol': {'fit_precision': 'fp32'}}
+    """
+    cfg = copy.deepcopy(dict(saved))
+    if not isinstance(cfg.get("planner"), Mapping):
+        return cfg
+    for old, new in RENAMED_KEYS.items():
+        (og, ok), (ng, nk) = old.split("."), new.split(".")
+        if ok in cfg.get(og, {}) and nk not in cfg.get(ng, {}):
+            cfg[ng][nk] = cfg[og].pop(ok)
+    for key, value in ADDED_KEYS.items():
+        group, name = key.split(".")
+        cfg.setdefault(group, {}).setdefault(name, value)
+    return cfg
 
 
 def check_device(device: str) -> None:

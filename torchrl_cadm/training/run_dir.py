@@ -31,6 +31,7 @@ import torch
 from matplotlib.figure import Figure
 
 from torchrl_cadm.metadata import provenance, run_metadata  # noqa: F401  (re-exported for the loops)
+from torchrl_cadm.training.config import upgrade_config
 
 CONFIG_NAME = "config.yaml"
 RESULTS_NAME = "results.json"
@@ -71,7 +72,7 @@ def save_config(run_dir: str, cfg: Mapping) -> None:
 
 
 def load_config(run_dir: str) -> dict:
-    """Read ``config.yaml`` of a run directory.
+    """Read ``config.yaml`` of a run directory, in today's keys (:func:`~torchrl_cadm.training.config.upgrade_config`).
 
     Raises:
         FileNotFoundError: when ``run_dir`` holds no ``config.yaml`` (not a run directory).
@@ -81,7 +82,7 @@ def load_config(run_dir: str) -> dict:
     path = os.path.join(run_dir, CONFIG_NAME)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir!r} is not a run directory: it has no {CONFIG_NAME}")
-    return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    return upgrade_config(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
 
 
 def write_text_atomic(path: str, text: str) -> None:

@@ -11,5 +11,5 @@ model:
   future_length: 100
 planner:
   type: rs
-  candidates: 500
+  num_candidates: 500
   horizon: 10

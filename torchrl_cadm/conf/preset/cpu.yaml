@@ -19,7 +19,7 @@ model:
   hidden: ${cadm.per_task:[64,64,64],[200,200,200,200]}
   encoder_hidden: ${cadm.per_task:[64,32],[256,128,64]}
 planner:
-  candidates: 100
+  num_candidates: 100
   horizon: 15
   elites: 20
   cem_iterations: 3

@@ -18,7 +18,7 @@ model:
   history_length: 3
   future_length: 3
 planner:
-  candidates: 8
+  num_candidates: 8
   horizon: 3
   elites: 4
   cem_iterations: 2

@@ -20,11 +20,11 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict
 
-from torchrl_cadm.envs.base import Task
+from torchrl_cadm.envs.task import Task
 
 
 class DampedGainTask(Task):
-    """:class:`~torchrl_cadm.envs.base.Task` view of the synthetic system (model side only, not registered)."""
+    """:class:`~torchrl_cadm.envs.task.Task` view of the synthetic system (model side only, not registered)."""
 
     name = "synthetic_damped_gain"
     parameter_names = ("gain",)

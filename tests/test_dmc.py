@@ -7,8 +7,8 @@ from sim_checks import checked_make_env, final_observation
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_cadm.envs import get_task, make_env, task_names
-from torchrl_cadm.envs import dmc
-from torchrl_cadm.envs.presets import REGIMES
+from torchrl_cadm.envs.dmc import tasks as dmc
+from torchrl_cadm.envs.presets import DMC_PRESETS, REGIMES
 
 TASKS = {"dmc_cheetah_run": (17, 6), "dmc_walker_walk": (24, 6)}
 
@@ -30,7 +30,7 @@ def test_metadata_and_specs(name, envs):
     for spec in (env.observation_spec["observation"], env.action_spec, env.reward_spec):
         assert spec.dtype == torch.float32
     assert task.episode_length == 1000 and task.parameter_names == ("mass", "damping")
-    assert task.regime_corners("extreme") == dmc.DMC_PRESETS[name]["regimes"]["extreme"]
+    assert task.regime_corners("extreme") == DMC_PRESETS[name]["regimes"]["extreme"]
     with pytest.raises(ValueError, match="valid regimes"):
         task.regime_corners("hard")
     check_env_specs(env)
@@ -174,7 +174,7 @@ def test_make_env_randomizes(name):
 def test_direct_stepper_equals_the_suite_step(domain, task_name):
     """DMCDirectStepper (raw MjData, batched rewards) gives what the suite's own step gives, bit for bit, through
     the suite's time limit, for randomized physics and strong random actions."""
-    from torchrl_cadm.envs.dmc_step import DMCDirectStepper, DMCLoopStepper
+    from torchrl_cadm.envs.dmc.steppers import DMCDirectStepper, DMCLoopStepper
 
     def handles():
         out = [dmc.FlatDMControlEnv(domain, task_name) for _ in range(3)]
@@ -201,7 +201,7 @@ def test_direct_stepper_equals_the_suite_step(domain, task_name):
 
 
 def test_direct_stepper_refuses_other_suite_tasks():
-    from torchrl_cadm.envs.dmc_step import DMCDirectStepper
+    from torchrl_cadm.envs.dmc.steppers import DMCDirectStepper
 
     hopper = [dmc.FlatDMControlEnv("hopper", "hop")]
     assert not DMCDirectStepper.supports(hopper)
@@ -210,7 +210,7 @@ def test_direct_stepper_refuses_other_suite_tasks():
 
 
 def test_fused_dmc_tasks_use_the_direct_stepper():
-    from torchrl_cadm.envs.dmc_step import DMCDirectStepper
+    from torchrl_cadm.envs.dmc.steppers import DMCDirectStepper
 
     for name in ("dmc_cheetah_run", "dmc_walker_walk"):
         assert isinstance(make_env(name, "train", num_envs=2, seed=0)._stepper, DMCDirectStepper)

@@ -9,7 +9,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_cadm.envs import FusedTaskEnv, get_task, make_env, task_names
-from torchrl_cadm.envs.mujoco.gym_envs import unwrap_mujoco_env
+from torchrl_cadm.envs.mujoco.sims import unwrap_mujoco_env
 
 from test_envs_core import _BlowUpTask  # pendulum whose state turns NaN on step 3 when the mass is >= 1e6
 
@@ -316,7 +316,7 @@ def test_auto_reset_of_extra_root_entries_matches_torchrl():
 def test_each_family_gets_its_batched_stepper():
     from test_envs_core import _WarningTask
 
-    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+    from torchrl_cadm.envs.mujoco.steppers import MujocoBatchStepper
     from torchrl_cadm.envs.steppers import BatchedSimStepper, LoopStepper
 
     kinds = {name: type(FusedTaskEnv(name, num_envs=2, history_length=0)._stepper).__name__ for name in GYM_TASKS}

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_cadm.envs.base import Task
+from torchrl_cadm.envs.task import Task
 from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker, reconstruct_transitions
 from torchrl_cadm.objectives.grbal_loss import GrBALLoss
 

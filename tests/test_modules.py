@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_cadm.envs.base import Task
+from torchrl_cadm.envs.task import Task
 from torchrl_cadm.modules import (
     BackwardModel,
     CaDMWorldModel,

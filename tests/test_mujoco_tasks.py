@@ -6,8 +6,8 @@ import torch
 from sim_checks import checked_make_env, final_observation
 
 from torchrl_cadm.envs import get_task, make_env, task_names
-from torchrl_cadm.envs import mujoco_tasks as mt
-from torchrl_cadm.envs.mujoco.gym_envs import HUMANOID_ACTION_SCALE, unwrap_mujoco_env
+from torchrl_cadm.envs.mujoco import tasks as mt
+from torchrl_cadm.envs.mujoco.sims import HUMANOID_ACTION_SCALE, unwrap_mujoco_env
 from torchrl_cadm.envs.presets import REGIMES
 
 TASKS = ["halfcheetah", "crippled_halfcheetah", "ant", "slim_humanoid"]
@@ -309,7 +309,7 @@ def _sims_with_varied_physics(task_name: str, n: int):
 @pytest.mark.parametrize("name", TASKS)
 def test_batch_stepper_equals_each_env_step(name):
     """MujocoBatchStepper (the fused backend) gives bit for bit what env.step gives, env by env."""
-    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+    from torchrl_cadm.envs.mujoco.steppers import MujocoBatchStepper
 
     n = 3
     batched, single = _sims_with_varied_physics(name, n), _sims_with_varied_physics(name, n)
@@ -329,7 +329,7 @@ def test_batch_stepper_equals_each_env_step(name):
 
 
 def test_batch_stepper_flags_instability_and_refuses_overridden_steps():
-    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
+    from torchrl_cadm.envs.mujoco.steppers import MujocoBatchStepper
 
     sims = _sims_with_varied_physics("halfcheetah", 2)
     sims[1].data.qvel[:] = 1e12

@@ -17,7 +17,7 @@ from torchrl_cadm.planners import (
     imagined_returns,
     member_context,
 )
-from torchrl_cadm.planners.testing import LinearModel, PointMass
+from torchrl_cadm.planners.toy_problems import LinearModel, PointMass
 
 
 def start_td(obs, context=None, batch_dims=None, **extra):

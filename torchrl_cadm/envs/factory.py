@@ -7,11 +7,11 @@ import functools
 import torch
 from torchrl.envs import Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-from torchrl_cadm.envs.base import Task, check_regime, get_task
 from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.guard import InstabilityGuard
 from torchrl_cadm.envs.history import TransitionHistory
 from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners
+from torchrl_cadm.envs.task import Task, check_regime, get_task, registered_tasks
 
 
 def make_single_env(task: Task | str, regime="train", device="cpu") -> TransformedEnv:
@@ -130,6 +130,4 @@ def _check_backend(backend: str | None, parallel: bool, task: Task) -> str:
 
 
 def _is_registered(task: Task) -> bool:
-    from torchrl_cadm.envs.base import _TASKS
-
-    return _TASKS.get(task.name) is type(task)
+    return registered_tasks().get(task.name) is type(task)

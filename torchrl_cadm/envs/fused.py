@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.base import NO_DEFAULT
 from torchrl.envs import EnvBase
 
-from torchrl_cadm.envs.base import Task, get_task
+from torchrl_cadm.envs.task import Task, get_task
 from torchrl_cadm.envs.randomize import draw_parameters, regime_corners
 from torchrl_cadm.envs.steppers import make_stepper
 
@@ -130,13 +130,13 @@ class FusedTaskEnv(EnvBase):
     @staticmethod
     def supports(task: Task | str) -> bool:
         """Whether the task can be fused: it is built on a gymnasium simulator (``task.gym_id`` is not ``None``)
-        or is a dm_control suite task (:class:`~torchrl_cadm.envs.dmc.DMCTask`).
+        or is a dm_control suite task (:class:`~torchrl_cadm.envs.dmc.tasks.DMCTask`).
 
         Example:
             >>> FusedTaskEnv.supports("halfcheetah"), FusedTaskEnv.supports("dmc_cheetah_run")
             (True, True)
         """
-        from torchrl_cadm.envs.dmc import DMCTask
+        from torchrl_cadm.envs.dmc.tasks import DMCTask
 
         task = get_task(task)
         return task.gym_id is not None or isinstance(task, DMCTask)

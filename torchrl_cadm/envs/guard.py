@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
-from torchrl_cadm.envs.base import Task, get_task
+from torchrl_cadm.envs.task import Task, get_task
 
 
 class InstabilityGuard(Transform):

@@ -3,7 +3,8 @@
 Each regime is a list of *corners*; at every reset a corner is drawn uniformly, then each
 parameter uniformly from that corner's set of values. Values are multipliers of the nominal
 MuJoCo model value for the MuJoCo tasks and absolute values for CartPole and Pendulum.
-``tests/test_presets.py`` checks this table against ``shared/reference/cadm2020.json``.
+``tests/test_presets.py`` checks :data:`TASK_PRESETS` against ``shared/reference/cadm2020.json``.
+:data:`DMC_PRESETS` holds the dm_control tasks' sets, which no paper gives (they are HalfCheetah's).
 """
 
 from __future__ import annotations
@@ -57,3 +58,14 @@ TASK_PRESETS: dict[str, dict] = {'cartpole': {'episode_length': 200,
                                'extreme': [{'mass': [0.4, 0.5], 'damping': [0.4, 0.5]},
                                            {'mass': [1.7, 1.8], 'damping': [1.7, 1.8]}]}}}
 
+_MASS_DAMPING_REGIMES = {
+    "train": [{"mass": [0.75, 0.85, 1.0, 1.15, 1.25], "damping": [0.75, 0.85, 1.0, 1.15, 1.25]}],
+    "moderate": [{"mass": [0.4, 0.5], "damping": [0.4, 0.5]}, {"mass": [1.5, 1.6], "damping": [1.5, 1.6]}],
+    "extreme": [{"mass": [0.2, 0.3], "damping": [0.2, 0.3]}, {"mass": [1.7, 1.8], "damping": [1.7, 1.8]}],
+}
+
+DMC_PRESETS: dict[str, dict] = {
+    "dmc_cheetah_run": {"episode_length": 1000, "regimes": _MASS_DAMPING_REGIMES},
+    "dmc_walker_walk": {"episode_length": 1000, "regimes": _MASS_DAMPING_REGIMES},
+}
+"""Parameter sets of the dm_control tasks (multipliers of the nominal model), as package data."""

@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_cadm.envs.base import Task, check_regime, get_task
+from torchrl_cadm.envs.task import Task, check_regime, get_task
 
 Corners = Sequence[Mapping[str, Sequence]]
 

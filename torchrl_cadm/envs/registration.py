@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import gymnasium
 
-from torchrl_cadm.envs.base import _REGISTER_HOOKS, Task, get_task, task_names
 from torchrl_cadm.envs.randomize import regime_corners, sample_parameters
+from torchrl_cadm.envs.task import Task, get_task, on_task_registered, registered_tasks, task_names
 
 NAMESPACE = "torchrl_cadm"
 
@@ -84,10 +84,7 @@ def _register_class(cls: type[Task]) -> None:
 
 def register_gymnasium_envs() -> list[str]:
     """Register the ids of all registered tasks (and of tasks registered later); return the ids."""
-    from torchrl_cadm.envs.base import _TASKS
-
-    if _register_class not in _REGISTER_HOOKS:
-        _REGISTER_HOOKS.append(_register_class)
-    for name in task_names():
-        _register_class(_TASKS[name])
+    on_task_registered(_register_class)
+    for cls in registered_tasks().values():
+        _register_class(cls)
     return [i for i in (gym_id(n) for n in task_names()) if i is not None]

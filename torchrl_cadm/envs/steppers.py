@@ -5,7 +5,7 @@ unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for 
 ``after_reset(rows)``, called after the simulators ``rows`` were reset one by one; a stepper may define
 ``reset_sim(i) -> obs`` when its simulators are not gymnasium envs (dm_control). ``commands`` are the agent's
 actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
-stepper of the simulators' family when there is one (:class:`~torchrl_cadm.envs.mujoco.batch_step.MujocoBatchStepper`,
+stepper of the simulators' family when there is one (:class:`~torchrl_cadm.envs.mujoco.steppers.MujocoBatchStepper`,
 or :class:`BatchedSimStepper` for :class:`BatchSteppedEnv` classes such as the classic-control envs), else
 :class:`LoopStepper`, which calls each simulator's gymnasium ``step``.
 """
@@ -16,7 +16,7 @@ import operator
 
 import numpy as np
 
-from torchrl_cadm.envs.base import Task
+from torchrl_cadm.envs.task import Task
 
 
 def step_matches_batch(cls: type, batch_method: str) -> bool:
@@ -24,7 +24,7 @@ def step_matches_batch(cls: type, batch_method: str) -> bool:
     ``step`` also defines ``batch_method`` (a subclass that overrides ``step`` only must be stepped one by one).
 
     Example:
-        >>> from torchrl_cadm.envs.classic import RandomPendulumEnv
+        >>> from torchrl_cadm.envs.classic.sims import RandomPendulumEnv
         >>> step_matches_batch(RandomPendulumEnv, "step_batch")
         True
     """
@@ -75,7 +75,7 @@ class BatchedSimStepper:
         sims: the gymnasium envs (see :meth:`supports`).
 
     Example:
-        >>> from torchrl_cadm.envs.classic import RandomPendulumEnv
+        >>> from torchrl_cadm.envs.classic.sims import RandomPendulumEnv
         >>> sims = [RandomPendulumEnv() for _ in range(3)]
         >>> for sim in sims:
         ...     _ = sim.reset(seed=0)
@@ -189,12 +189,12 @@ def make_stepper(task: Task, handles, sims):
         handles: the simulators' TorchRL wrappers.
         sims: the gymnasium envs inside ``handles`` (as ``task.gym_env(handle)``).
     """
-    from torchrl_cadm.envs.dmc import DMCTask
-    from torchrl_cadm.envs.mujoco.batch_step import MujocoBatchStepper
-    from torchrl_cadm.envs.mujoco_tasks import MujocoTask
+    from torchrl_cadm.envs.dmc.tasks import DMCTask
+    from torchrl_cadm.envs.mujoco.steppers import MujocoBatchStepper
+    from torchrl_cadm.envs.mujoco.tasks import MujocoTask
 
     if isinstance(task, DMCTask):
-        from torchrl_cadm.envs.dmc_step import DMCDirectStepper, DMCLoopStepper
+        from torchrl_cadm.envs.dmc.steppers import DMCDirectStepper, DMCLoopStepper
 
         dmc_stepper = DMCDirectStepper if DMCDirectStepper.supports(handles) else DMCLoopStepper
         stepper, own_unstable = dmc_stepper(handles), MujocoTask.unstable

@@ -41,7 +41,7 @@ from collections.abc import Callable, Mapping
 import torch
 from tensordict.nn import TensorDictSequential
 
-from torchrl_cadm.envs.base import episode_steps
+from torchrl_cadm.envs.task import episode_steps
 from torchrl_cadm.methods.planning import build_planner
 from torchrl_cadm.methods.registry import MethodParts, MethodSpec, register_method
 from torchrl_cadm.modules.grbal import GrBALDynamics, GrBALHistoryPacker

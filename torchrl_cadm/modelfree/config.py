@@ -107,7 +107,7 @@ def validate_ppo_config(cfg: Mapping) -> None:
     """Check a complete PPO config; raise :class:`ValueError` naming the bad value and the valid choices."""
     import torchrl_cadm.envs  # noqa: F401  (registers the tasks)
     from torchrl_cadm.envs import REGIMES
-    from torchrl_cadm.envs.base import get_task
+    from torchrl_cadm.envs.task import get_task
     from torchrl_cadm.training.config import check_device
 
     _require(cfg["method"] in CONDITIONINGS,

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_cadm.envs.base import Task, get_task
+from torchrl_cadm.envs.task import Task, get_task
 from torchrl_cadm.modules._keys import KeyedModule
 from torchrl_cadm.modules.defaults import DYNAMICS_HEAD_DECAY, DYNAMICS_HIDDEN_DECAYS, layer_decays
 from torchrl_cadm.modules.ensemble import EnsembleMLP
@@ -223,7 +223,7 @@ class CaDMWorldModel(_EnsembleDynamics):
     Stacked DM takes a :class:`~torchrl_cadm.modules.context.StackedHistoryEncoder`'s output as its context.
 
     Args:
-        task: a :class:`~torchrl_cadm.envs.base.Task` or its registry name (dims and pre/post-processing).
+        task: a :class:`~torchrl_cadm.envs.task.Task` or its registry name (dims and pre/post-processing).
         context_dim: width of the context input (0: no context).
         ensemble_size: number of members ``E`` (all in one batched matmul per layer).
         probabilistic: Gaussian members with a bounded learned log-variance (PE); else deterministic (MSE).

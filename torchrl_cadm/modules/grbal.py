@@ -93,7 +93,7 @@ class GrBALDynamics(KeyedModule):
     """Gradient-based adaptive MLP dynamics (GrBAL) with batched per-env adaptation.
 
     Args:
-        task: the :class:`~torchrl_cadm.envs.base.Task` (``obs_dim``, ``action_dim``, ``discrete``,
+        task: the :class:`~torchrl_cadm.envs.task.Task` (``obs_dim``, ``action_dim``, ``discrete``,
             ``obs_preproc``, ``targ_proc``, ``obs_postproc``, ``proc_obs_dim``).
         hidden: hidden layer widths (reference: 3 x 512).
         activation: ``"relu"`` (reference), ``"tanh"`` or ``"swish"``.

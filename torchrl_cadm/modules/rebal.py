@@ -33,7 +33,7 @@ class ReBALDynamics(KeyedModule):
     """Recurrent-based adaptive dynamics (ReBAL): an LSTM over normalized (obs, action).
 
     Args:
-        task: the :class:`~torchrl_cadm.envs.base.Task` (dims and pre/post-processing).
+        task: the :class:`~torchrl_cadm.envs.task.Task` (dims and pre/post-processing).
         hidden_size: LSTM units (reference 256).
 
     Keyword Args:

@@ -52,7 +52,7 @@ class CEMPlanner(ShootingPlannerBase):
 
     Example:
         >>> from torchrl_cadm.planners import DynamicsModelEnv
-        >>> from torchrl_cadm.planners.testing import PointMass, LinearModel
+        >>> from torchrl_cadm.planners.toy_problems import PointMass, LinearModel
         >>> env = DynamicsModelEnv(LinearModel(2, dt=0.5), PointMass(2, target=0.25))
         >>> planner = CEMPlanner(env, planning_horizon=2, num_candidates=200, top_k=20, seed=0)
         >>> td = env.reset(env.full_observation_spec.zero())
@@ -163,7 +163,7 @@ class ICEMPlanner(CEMPlanner):
 
     Example:
         >>> from torchrl_cadm.planners import DynamicsModelEnv
-        >>> from torchrl_cadm.planners.testing import PointMass, LinearModel
+        >>> from torchrl_cadm.planners.toy_problems import PointMass, LinearModel
         >>> env = DynamicsModelEnv(LinearModel(1, dt=0.5), PointMass(1, target=0.25))
         >>> planner = ICEMPlanner(env, planning_horizon=5, num_candidates=64, top_k=8, seed=0)
         >>> planner.population(4)

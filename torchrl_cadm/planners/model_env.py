@@ -128,7 +128,7 @@ class DynamicsModelEnv(ModelBasedEnvBase):
         device: the env's device.
 
     Example:
-        >>> from torchrl_cadm.planners.testing import PointMass, LinearModel
+        >>> from torchrl_cadm.planners.toy_problems import PointMass, LinearModel
         >>> env = DynamicsModelEnv(LinearModel(2), PointMass(2))
         >>> start = env.reset(env.full_observation_spec.zero())
         >>> env.rollout(3, auto_reset=False, tensordict=start)["next", "reward"].shape

@@ -34,7 +34,7 @@ class RandomShootingPlanner(ShootingPlannerBase):
 
     Example:
         >>> from torchrl_cadm.planners import DynamicsModelEnv
-        >>> from torchrl_cadm.planners.testing import PointMass, LinearModel
+        >>> from torchrl_cadm.planners.toy_problems import PointMass, LinearModel
         >>> env = DynamicsModelEnv(LinearModel(1, discrete=True), PointMass(1, target=3.0, discrete=True))
         >>> planner = RandomShootingPlanner(env, planning_horizon=3, num_candidates=64, seed=0)
         >>> td = env.reset(env.full_observation_spec.zero())

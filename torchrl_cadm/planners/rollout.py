@@ -80,10 +80,10 @@ def member_context(context: torch.Tensor | None, ensemble_size: int, batch: int)
 
 def may_terminate(task) -> bool:
     """Whether ``task.done`` can ever be True (False for tasks keeping the never-done default of ``Task``)."""
+    from torchrl_cadm.envs.task import Task
+
     done = getattr(type(task), "done", None)
-    if done is None:
-        return False
-    return not (done.__module__ == "torchrl_cadm.envs.base" and done.__qualname__ == "Task.done")
+    return done is not None and done is not Task.done
 
 
 def _redraw_members(x: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:

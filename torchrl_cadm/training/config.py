@@ -262,7 +262,7 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
 
 def _check_task_and_method(task: str, method: str) -> None:
     import torchrl_cadm.envs  # noqa: F401  (registers the tasks)
-    from torchrl_cadm.envs.base import get_task
+    from torchrl_cadm.envs.task import get_task
     get_task(task)
     get_method(method)
 
@@ -284,7 +284,7 @@ def validate_config(cfg: Mapping) -> None:
     Every check runs before any env, model or file is made, so a bad value costs nothing.
     """
     from torchrl_cadm.envs import REGIMES
-    from torchrl_cadm.envs.base import get_task
+    from torchrl_cadm.envs.task import get_task
 
     task = get_task(cfg["task"])
     _require(isinstance(cfg["seed"], int) and cfg["seed"] >= 0, f"seed must be an integer >= 0, got {cfg['seed']!r}")
@@ -360,7 +360,7 @@ def validate_config(cfg: Mapping) -> None:
 
 def episode_length(cfg: Mapping) -> int:
     """The episode length of a resolved config: ``protocol.max_episode_steps`` or the task's own."""
-    from torchrl_cadm.envs.base import episode_steps
+    from torchrl_cadm.envs.task import episode_steps
 
     return episode_steps(cfg["task"], cfg["protocol"]["max_episode_steps"])
 

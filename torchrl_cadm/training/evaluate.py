@@ -27,7 +27,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, StepCounter, TransformedEnv
 
-from torchrl_cadm.envs.base import Task
+from torchrl_cadm.envs.task import Task
 from torchrl_cadm.envs.factory import make_single_env
 from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.history import TransitionHistory

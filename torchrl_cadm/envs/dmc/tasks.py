@@ -1,11 +1,10 @@
 """dm_control suite tasks with randomized mass and damping: ``dmc_cheetah_run`` and ``dmc_walker_walk``.
 
-An extension none of the original codebases have. The simulator is TorchRL's ``DMControlEnv``
-(subclassed as :class:`FlatDMControlEnv`) so that the observation is the suite's observation dict
-concatenated, in the suite's key order, into one float32 vector ``"observation"``; actions and
-rewards are float32 too. ``mass`` multiplies every ``body_mass`` and ``damping`` every
-``dof_damping`` of the nominal model, as for HalfCheetah, with the parameter sets of
-:data:`DMC_PRESETS` (the HalfCheetah sets: same spirit, same numbers).
+An extension none of the original codebases have. The simulator is
+:class:`~torchrl_cadm.envs.dmc.sims.FlatDMControlEnv` (the suite's observations as one float32 vector).
+``mass`` multiplies every ``body_mass`` and ``damping`` every ``dof_damping`` of the nominal model, as for
+HalfCheetah, with the parameter sets of :data:`~torchrl_cadm.envs.presets.DMC_PRESETS` (the HalfCheetah sets:
+same spirit, same numbers).
 
 Rewards are dm_control's own. They depend on the torso subtree's centre-of-mass velocity, which
 is not part of the observation, so the torch :meth:`~DMCTask.reward` is an **approximation** that
@@ -28,97 +27,11 @@ import math
 
 import numpy as np
 import torch
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.libs.dm_control import DMControlEnv
 
-from torchrl_cadm.envs.base import check_regime, host_device, register_task
-from torchrl_cadm.envs.mujoco_tasks import _MassDampingTask
-
-_MASS_DAMPING_REGIMES = {
-    "train": [{"mass": [0.75, 0.85, 1.0, 1.15, 1.25], "damping": [0.75, 0.85, 1.0, 1.15, 1.25]}],
-    "moderate": [{"mass": [0.4, 0.5], "damping": [0.4, 0.5]}, {"mass": [1.5, 1.6], "damping": [1.5, 1.6]}],
-    "extreme": [{"mass": [0.2, 0.3], "damping": [0.2, 0.3]}, {"mass": [1.7, 1.8], "damping": [1.7, 1.8]}],
-}
-
-DMC_PRESETS: dict[str, dict] = {
-    "dmc_cheetah_run": {"episode_length": 1000, "regimes": _MASS_DAMPING_REGIMES},
-    "dmc_walker_walk": {"episode_length": 1000, "regimes": _MASS_DAMPING_REGIMES},
-}
-"""Parameter sets of the dm_control tasks (multipliers of the nominal model), as package data."""
-
-
-class FlatDMControlEnv(DMControlEnv):
-    """``DMControlEnv`` with one float32 ``"observation"`` vector, float32 actions and rewards.
-
-    It also keeps the nominal ``body_mass`` / ``dof_damping`` (copied once, at construction) and
-    whether MuJoCo warned during the last step (``last_step_warned``); physics errors are logged
-    instead of raised so the instability guard can end the episode.
-
-    Args:
-        env_name: dm_control domain (``"cheetah"``, ``"walker"``, ...).
-        task_name: the domain's task (``"run"``, ``"walk"``, ...).
-        **kwargs: forwarded to ``DMControlEnv`` (``device``, ``from_pixels`` is not supported).
-
-    Example:
-        >>> env = FlatDMControlEnv("walker", "walk")
-        >>> env.rollout(2)["next", "observation"].shape
-        torch.Size([2, 24])
-    """
-
-    def __init__(self, env_name: str, task_name: str, **kwargs):
-        if kwargs.get("from_pixels"):
-            raise ValueError("FlatDMControlEnv supports state observations only (from_pixels=False)")
-        super().__init__(env_name, task_name, **kwargs)
-        self.nominal_body_mass = self.model.body_mass.copy()
-        self.nominal_dof_damping = self.model.dof_damping.copy()
-        self.last_step_warned = False
-        self._shared_rng = None
-
-    @property
-    def physics(self):
-        return self._env.physics
-
-    @property
-    def model(self):
-        return self._env.physics.model
-
-    @property
-    def data(self):
-        return self._env.physics.data
-
-    def state_is_finite(self) -> bool:
-        return bool(np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all())
-
-    def _make_specs(self, env) -> None:
-        super()._make_specs(env)
-        self._obs_keys = list(self._env.observation_spec())
-        dim = sum(max(1, int(np.prod(s.shape))) for s in self._env.observation_spec().values())
-        self.observation_spec = Composite(
-            observation=Unbounded((dim,), dtype=torch.float32, device=self.device), device=self.device
-        )
-        action = self.action_spec
-        self.action_spec = Bounded(
-            low=action.space.low.float(), high=action.space.high.float(), shape=action.shape,
-            dtype=torch.float32, device=self.device,
-        )
-        self.reward_spec = Unbounded((1,), dtype=torch.float32, device=self.device)
-
-    def _output_transform(self, timestep_tuple):
-        obs, *rest = super()._output_transform(timestep_tuple)
-        flat = np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in self._obs_keys])
-        return ({"observation": flat}, *rest)
-
-    def _reset(self, tensordict=None, **kwargs):
-        self.last_step_warned = False
-        return super()._reset(tensordict, **kwargs)
-
-    def _step(self, tensordict):
-        physics = self._env.physics
-        physics.data.warning.number[:] = 0
-        with physics.suppress_physics_errors():
-            out = super()._step(tensordict)
-        self.last_step_warned = bool(physics.data.warning.number.any())
-        return out
+from torchrl_cadm.envs.dmc.sims import FlatDMControlEnv
+from torchrl_cadm.envs.mujoco.tasks import MassDampingTask
+from torchrl_cadm.envs.presets import DMC_PRESETS
+from torchrl_cadm.envs.task import check_regime, host_device, register_task
 
 
 def _linear_tolerance_above(x: torch.Tensor, lower: float, margin: float, value_at_margin: float) -> torch.Tensor:
@@ -134,8 +47,8 @@ def _gaussian_tolerance_above(x: torch.Tensor, lower: float, margin: float, valu
     return torch.exp(-0.5 * (d * scale) ** 2)
 
 
-class DMCTask(_MassDampingTask):
-    """A dm_control suite task with mass and damping multipliers (see the module docstring).
+class DMCTask(MassDampingTask):
+    """A dm_control suite task with mass and damping multipliers.
 
     Subclasses set ``domain``, ``task``, ``obs_dim``, ``action_dim`` and ``speed_index`` (the
     observation entry used in place of the torso subtree's x-velocity) and implement

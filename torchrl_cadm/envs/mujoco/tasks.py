@@ -1,6 +1,6 @@
 """The paper's MuJoCo tasks: HalfCheetah, CrippledHalfCheetah, Ant and SlimHumanoid.
 
-The simulators are the gymnasium subclasses of :mod:`torchrl_cadm.envs.mujoco.gym_envs`, wrapped
+The simulators are the gymnasium subclasses of :mod:`torchrl_cadm.envs.mujoco.sims`, wrapped
 in TorchRL's ``GymWrapper``. Physics parameters are multipliers of the nominal model values stored
 once per env; CrippledHalfCheetah's ``crippled`` is a 0/1 float mask over the 6 actuators
 (1 = crippled: its command is zeroed before it reaches the simulator). The torch rewards are
@@ -8,7 +8,7 @@ functions of ``(obs, action, next_obs)`` and equal the env's reward on real tran
 
 Example:
     >>> import torch
-    >>> from torchrl_cadm.envs.mujoco_tasks import HalfCheetahTask
+    >>> from torchrl_cadm.envs.mujoco import HalfCheetahTask
     >>> task = HalfCheetahTask()
     >>> env = task.make_base_env()
     >>> task.set_physics(env, {"mass": 1.25, "damping": 0.75})
@@ -27,9 +27,22 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from torchrl_cadm.envs.base import Task, host_device, register_task
-from torchrl_cadm.envs.mujoco import gym_envs as G
+from torchrl_cadm.envs.mujoco.sims import (
+    ANT_ALIVE_BONUS,
+    ANT_CTRL_COST,
+    HALFCHEETAH_CTRL_COST,
+    HUMANOID_ACTION_SCALE,
+    HUMANOID_ALIVE_BONUS,
+    HUMANOID_CTRL_COST,
+    HUMANOID_HEALTHY_Z,
+    HUMANOID_VELOCITY_WEIGHT,
+    CaDMAntEnv,
+    CaDMHalfCheetahEnv,
+    CaDMSlimHumanoidEnv,
+    unwrap_mujoco_env,
+)
 from torchrl_cadm.envs.presets import TASK_PRESETS
+from torchrl_cadm.envs.task import Task, host_device, register_task
 
 
 def _sq(action: torch.Tensor) -> torch.Tensor:
@@ -99,7 +112,7 @@ class MujocoTask(Task):
 
     def _sim(self, base_env):
         """The simulator object holding ``model``, ``data`` and the nominal physics."""
-        return G.unwrap_mujoco_env(base_env)
+        return unwrap_mujoco_env(base_env)
 
     def _apply(self, env, params) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -108,7 +121,7 @@ class MujocoTask(Task):
         raise NotImplementedError
 
 
-class _MassDampingTask(MujocoTask):
+class MassDampingTask(MujocoTask):
     """``mass`` scales every ``body_mass`` and ``damping`` every ``dof_damping`` of the nominal model."""
 
     parameter_names = ("mass", "damping")
@@ -139,11 +152,11 @@ class _CheetahFunctions:
         return torch.cat([pred[..., :1], obs[..., 1:] + pred[..., 1:]], dim=-1)
 
     def reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-        return next_obs[..., 0] - G.HALFCHEETAH_CTRL_COST * _sq(action)
+        return next_obs[..., 0] - HALFCHEETAH_CTRL_COST * _sq(action)
 
 
 @register_task
-class HalfCheetahTask(_CheetahFunctions, _MassDampingTask):
+class HalfCheetahTask(_CheetahFunctions, MassDampingTask):
     """HalfCheetah (gymnasium v5 model, frame_skip 5) with mass and damping multipliers.
 
     Observation (18): ``[(x_t - x_{t-1})/dt, qpos[1:], qvel]``; reward ``obs'[0] - 0.1 |a|^2``.
@@ -157,7 +170,7 @@ class HalfCheetahTask(_CheetahFunctions, _MassDampingTask):
     episode_length = TASK_PRESETS["halfcheetah"]["episode_length"]
     obs_dim = 18
     action_dim = 6
-    gym_env_class = G.CaDMHalfCheetahEnv
+    gym_env_class = CaDMHalfCheetahEnv
 
 
 def crippled_mask(indices, num_actuators: int = 6) -> np.ndarray:
@@ -198,7 +211,7 @@ class CrippledHalfCheetahTask(_CheetahFunctions, MujocoTask):
     parameter_names = ("crippled",)
     obs_dim = 18
     action_dim = 6
-    gym_env_class = G.CaDMHalfCheetahEnv
+    gym_env_class = CaDMHalfCheetahEnv
 
     def parameter_shape(self, name: str) -> tuple[int, ...]:
         if name != "crippled":
@@ -232,7 +245,7 @@ class AntTask(MujocoTask):
     parameter_names = ("mass",)
     obs_dim = 28
     action_dim = 8
-    gym_env_class = G.CaDMAntEnv
+    gym_env_class = CaDMAntEnv
     front_legs = ("front_left_leg", "front_right_leg")
     back_legs = ("back_leg", "right_back_leg")
 
@@ -258,11 +271,11 @@ class AntTask(MujocoTask):
     obs_postproc = _CheetahFunctions.obs_postproc
 
     def reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-        return next_obs[..., 0] - G.ANT_CTRL_COST * _sq(action) + G.ANT_ALIVE_BONUS
+        return next_obs[..., 0] - ANT_CTRL_COST * _sq(action) + ANT_ALIVE_BONUS
 
 
 @register_task
-class SlimHumanoidTask(_MassDampingTask):
+class SlimHumanoidTask(MassDampingTask):
     """SlimHumanoid: gymnasium's humanoid (dt 0.015) with mass and damping multipliers.
 
     Observation (45): ``[qpos[2:], qvel]`` (``obs[0]`` is the torso height, ``obs[22]`` the root
@@ -278,15 +291,15 @@ class SlimHumanoidTask(_MassDampingTask):
     episode_length = TASK_PRESETS["slim_humanoid"]["episode_length"]
     obs_dim = 45
     action_dim = 17
-    gym_env_class = G.CaDMSlimHumanoidEnv
+    gym_env_class = CaDMSlimHumanoidEnv
     dt = 0.003 * 5
     z_index = 0
     x_velocity_index = 22
 
     def reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-        ctrl = G.HUMANOID_ACTION_SCALE * action.clamp(-1.0, 1.0)
+        ctrl = HUMANOID_ACTION_SCALE * action.clamp(-1.0, 1.0)
         z = next_obs[..., self.z_index]
-        low, high = G.HUMANOID_HEALTHY_Z
-        alive = ((z >= low) & (z <= high)).to(next_obs.dtype) * G.HUMANOID_ALIVE_BONUS
-        velocity = G.HUMANOID_VELOCITY_WEIGHT / self.dt * next_obs[..., self.x_velocity_index]
-        return velocity - G.HUMANOID_CTRL_COST * _sq(ctrl) + alive
+        low, high = HUMANOID_HEALTHY_Z
+        alive = ((z >= low) & (z <= high)).to(next_obs.dtype) * HUMANOID_ALIVE_BONUS
+        velocity = HUMANOID_VELOCITY_WEIGHT / self.dt * next_obs[..., self.x_velocity_index]
+        return velocity - HUMANOID_CTRL_COST * _sq(ctrl) + alive

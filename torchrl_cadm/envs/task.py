@@ -1,4 +1,5 @@
-"""The :class:`Task` interface: one benchmark task, its physics parameters and its batched torch functions.
+"""The :class:`Task` interface (one benchmark task, its physics parameters and its batched torch functions) and
+the registry of tasks.
 
 A task knows how to build its bare simulator as a TorchRL env, how to read and write its physics
 parameters on that simulator, and how to compute its reward / termination / model pre- and
@@ -175,20 +176,34 @@ def check_regime(regime: str) -> str:
 
 
 _TASKS: dict[str, type[Task]] = {}
-
-
 _REGISTER_HOOKS: list = []
 
 
 def register_task(cls: type[Task]) -> type[Task]:
     """Class decorator adding a :class:`Task` subclass to the registry under ``cls.name``.
 
-    Callbacks in ``_REGISTER_HOOKS`` (the gymnasium registration) are called with the new class.
+    The hooks given to :func:`on_task_registered` (the gymnasium registration) are called with the new class.
     """
     _TASKS[cls.name] = cls
     for hook in _REGISTER_HOOKS:
         hook(cls)
     return cls
+
+
+def on_task_registered(hook) -> None:
+    """Call ``hook(cls)`` for every task class :func:`register_task` registers from now on (once per hook)."""
+    if hook not in _REGISTER_HOOKS:
+        _REGISTER_HOOKS.append(hook)
+
+
+def registered_tasks() -> dict[str, type[Task]]:
+    """The registered task classes by name, sorted by name (a copy: registering goes through :func:`register_task`).
+
+    Example:
+        >>> registered_tasks()["pendulum"].__name__
+        'PendulumTask'
+    """
+    return {name: _TASKS[name] for name in task_names()}
 
 
 def task_names() -> list[str]:

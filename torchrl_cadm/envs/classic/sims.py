@@ -1,36 +1,33 @@
-"""CartPole (force, pole length) and Pendulum (mass, length), built on gymnasium's classic-control envs.
+"""The classic-control simulators: gymnasium's CartPole and Pendulum with the CaDM rewards and starts.
 
-CartPole: gymnasium's ``CartPoleEnv`` dynamics, two discrete actions (one-hot in TorchRL), reward 1 while
-the *next* state is inside the thresholds (|x| < 2.4, |theta| < 12 degrees) and 0 on the failing step,
-which ends the episode. Termination is decided on the float32 observation the agent sees, so the torch
-``reward``/``done`` equal the env's exactly.
+``RandomCartPoleEnv``: gymnasium's ``CartPoleEnv`` dynamics, reward 1 while the *next* state is inside the thresholds
+(:data:`CARTPOLE_X_LIMIT`, :data:`CARTPOLE_THETA_LIMIT`: |x| < 2.4, |theta| < 12 degrees) and 0 on the failing
+step, which ends the episode. Termination is decided on the float32 observation the agent sees.
 
-Pendulum: the reference dynamics ``theta_dot += (3g/(2l) sin(theta) + 3/(m l^2) u) dt`` (gymnasium's, with
-``m`` and ``l`` randomized), observation ``[cos theta, sin theta, theta_dot]``. The agent-facing action
-is ``a`` in ``[-1, 1]`` and the applied torque is ``u = 2a`` (as the original's action rescaling); the
-reward is on the current state, ``-(theta^2 + 0.1 theta_dot^2 + 0.001 a^2)``. Episodes start hanging down,
-``theta ~ U[7pi/8, 9pi/8]`` (wrapped to ``[-pi, pi]``), ``theta_dot ~ U[-0.2, 0.2]``, as in the original CaDM
-env (``reset_mode="uniform"`` gives gymnasium's ``theta ~ U[-pi, pi]``, ``theta_dot ~ U[-1, 1]``).
+``RandomPendulumEnv``: the reference dynamics ``theta_dot += (3g/(2l) sin(theta) + 3/(m l^2) u) dt`` (gymnasium's),
+observation ``[cos theta, sin theta, theta_dot]``. The agent-facing action is ``a`` in ``[-1, 1]`` and the applied
+torque is ``u = 2a`` (as the original's action rescaling); the reward is on the current state,
+``-(theta^2 + 0.1 theta_dot^2 + 0.001 a^2)``. Episodes start hanging down, ``theta ~ U[7pi/8, 9pi/8]`` (wrapped to
+``[-pi, pi]``), ``theta_dot ~ U[-0.2, 0.2]``, as in the original CaDM env (``reset_mode="uniform"`` gives
+gymnasium's ``theta ~ U[-pi, pi]``, ``theta_dot ~ U[-1, 1]``).
+
+Both keep their physics as env attributes (what the tasks randomize) and can step a batch of envs at once
+(:class:`~torchrl_cadm.envs.steppers.BatchSteppedEnv`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Mapping
 
 import gymnasium
 import numpy as np
-import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.envs.classic_control.pendulum import PendulumEnv, angle_normalize
-from torchrl.envs import GymWrapper
 
-from torchrl_cadm.envs.base import Task, host_device, register_task
-from torchrl_cadm.envs.presets import TASK_PRESETS
 from torchrl_cadm.envs.steppers import BatchSteppedEnv
 
-_X_LIMIT = 2.4
-_THETA_LIMIT = 12 * 2 * math.pi / 360
+CARTPOLE_X_LIMIT = 2.4
+CARTPOLE_THETA_LIMIT = 12 * 2 * math.pi / 360
 PENDULUM_RESET_MODES = ("down", "uniform")
 
 
@@ -59,7 +56,7 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
 
     def step(self, action):
         obs, _, _, truncated, info = super().step(action)
-        failed = bool(abs(obs[0]) > _X_LIMIT or abs(obs[2]) > _THETA_LIMIT)
+        failed = bool(abs(obs[0]) > CARTPOLE_X_LIMIT or abs(obs[2]) > CARTPOLE_THETA_LIMIT)
         return obs, 0.0 if failed else 1.0, failed, truncated, info
 
     @classmethod
@@ -87,7 +84,7 @@ class RandomCartPoleEnv(BatchSteppedEnv, CartPoleEnv):
         for env, row in zip(envs, new):
             env.state = row
         obs = new.astype(np.float32)
-        failed = (np.abs(obs[:, 0]) > _X_LIMIT) | (np.abs(obs[:, 2]) > _THETA_LIMIT)
+        failed = (np.abs(obs[:, 0]) > CARTPOLE_X_LIMIT) | (np.abs(obs[:, 2]) > CARTPOLE_THETA_LIMIT)
         return obs, np.where(failed, 0.0, 1.0), failed, new
 
 
@@ -159,84 +156,3 @@ class RandomPendulumEnv(BatchSteppedEnv, PendulumEnv):
         obs[:, 1] = np.sin(new[:, 0])
         obs[:, 2] = new[:, 1]
         return obs, -cost, np.zeros(len(envs), dtype=bool), new
-
-
-class _ClassicTask(Task):
-    """Shared parts of the classic-control tasks (a gymnasium env with physics as attributes)."""
-
-    env_class: type
-    attributes: dict[str, str]  # parameter name -> env attribute
-
-    def make_base_env(self, device="cpu"):
-        return GymWrapper(self.env_class(), device=host_device(device))
-
-    def get_physics(self, base_env) -> dict[str, np.ndarray]:
-        env = base_env._env.unwrapped
-        return {name: np.asarray(getattr(env, attr), dtype=np.float32) for name, attr in self.attributes.items()}
-
-    def set_physics(self, base_env, params: Mapping[str, np.ndarray]) -> None:
-        self.check_parameters(params)
-        env = base_env._env.unwrapped
-        for name, value in params.items():
-            setattr(env, self.attributes[name], float(value))
-        self._after_set(env)
-
-    def _after_set(self, env) -> None:
-        pass
-
-
-@register_task
-class CartPoleTask(_ClassicTask):
-    """CartPole with randomized push force and pole half-length (masspole fixed at 0.1).
-
-    Example:
-        >>> task = CartPoleTask()
-        >>> task.reward(torch.zeros(4), torch.tensor([1.0, 0.0]), torch.tensor([0.0, 0.0, 0.3, 0.0]))
-        tensor(0.)
-    """
-
-    name = "cartpole"
-    parameter_names = ("force", "length")
-    obs_dim = 4
-    action_dim = 2
-    discrete = True
-    action_low = None
-    action_high = None
-    episode_length = TASK_PRESETS["cartpole"]["episode_length"]
-    env_class = RandomCartPoleEnv
-    attributes = {"force": "force_mag", "length": "length"}
-
-    def _after_set(self, env) -> None:
-        env.polemass_length = env.masspole * env.length
-
-    def done(self, next_obs: torch.Tensor) -> torch.Tensor:
-        return (next_obs[..., 0].abs() > _X_LIMIT) | (next_obs[..., 2].abs() > _THETA_LIMIT)
-
-    def reward(self, obs, action, next_obs):
-        return (~self.done(next_obs)).to(next_obs.dtype)
-
-
-@register_task
-class PendulumTask(_ClassicTask):
-    """Pendulum with randomized mass and length; actions in ``[-1, 1]`` scaled to torques in ``[-2, 2]``.
-
-    Example:
-        >>> task = PendulumTask()
-        >>> task.reward(torch.tensor([1.0, 0.0, 0.0]), torch.tensor([1.0]), torch.zeros(3))
-        tensor(-0.0010)
-    """
-
-    name = "pendulum"
-    parameter_names = ("mass", "length")
-    obs_dim = 3
-    action_dim = 1
-    action_low = -1.0
-    action_high = 1.0
-    episode_length = TASK_PRESETS["pendulum"]["episode_length"]
-    env_class = RandomPendulumEnv
-    attributes = {"mass": "m", "length": "l"}
-
-    def reward(self, obs, action, next_obs):
-        theta = torch.atan2(obs[..., 1], obs[..., 0])
-        a = action[..., 0].clamp(-1.0, 1.0)
-        return -(theta**2 + 0.1 * obs[..., 2] ** 2 + 0.001 * a**2)

@@ -3,7 +3,7 @@
 The per-simulator work is only what MuJoCo must do for each one (write ``ctrl``, ``mj_step`` for
 ``frame_skip`` substeps, ``mj_rnePostConstraint`` as gymnasium does, copy ``qpos`` / ``qvel`` out);
 controls, observations, rewards and the instability flags are computed for all simulators at once with
-the env class's batched :meth:`~torchrl_cadm.envs.mujoco.gym_envs._CaDMMujocoMixin.batch_ctrl` /
+the env class's batched :meth:`~torchrl_cadm.envs.mujoco.sims.CaDMMujocoEnv.batch_ctrl` /
 ``batch_outputs``, written to give bit for bit what the class's scalar ``step`` gives env by env (tested).
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from torchrl_cadm.envs.mujoco.gym_envs import _CaDMMujocoMixin
+from torchrl_cadm.envs.mujoco.sims import CaDMMujocoEnv
 from torchrl_cadm.envs.steppers import step_matches_batch
 
 
@@ -30,7 +30,7 @@ class MujocoBatchStepper:
         ValueError: if :meth:`supports` is false for ``envs``.
 
     Example:
-        >>> from torchrl_cadm.envs.mujoco.gym_envs import CaDMHalfCheetahEnv
+        >>> from torchrl_cadm.envs.mujoco.sims import CaDMHalfCheetahEnv
         >>> envs = [CaDMHalfCheetahEnv() for _ in range(2)]
         >>> for e in envs:
         ...     _ = e.reset(seed=0)
@@ -62,13 +62,13 @@ class MujocoBatchStepper:
 
     @staticmethod
     def supports(envs) -> bool:
-        """Whether ``envs`` can be stepped together: a non-empty sequence of one :class:`_CaDMMujocoMixin`
+        """Whether ``envs`` can be stepped together: a non-empty sequence of one :class:`CaDMMujocoEnv`
         class whose ``step`` its ``batch_outputs`` reproduces (a subclass overriding ``step`` must be stepped by
         itself), with the same ``frame_skip`` and model sizes."""
         if not envs:
             return False
         cls = type(envs[0])
-        if not isinstance(envs[0], _CaDMMujocoMixin) or not step_matches_batch(cls, "batch_outputs"):
+        if not isinstance(envs[0], CaDMMujocoEnv) or not step_matches_batch(cls, "batch_outputs"):
             return False
         first = envs[0]
         return all(type(env) is cls and env.frame_skip == first.frame_skip and env.model.nq == first.model.nq

@@ -69,11 +69,11 @@ def unwrap_mujoco_env(env):
     return env
 
 
-class _CaDMMujocoMixin:
-    """Shared bookkeeping (nominal physics, float32 observation space, warning tracking) and the batched step math.
+class CaDMMujocoEnv:
+    """Mixin of the CaDM MuJoCo envs: nominal physics, float32 observations, warning tracking, batched step math.
 
     Each class's ``step`` is plain scalar code for one env (what gymnasium users and the serial backend run);
-    the fused backend's :class:`~torchrl_cadm.envs.mujoco.batch_step.MujocoBatchStepper` steps all envs at once
+    the fused backend's :class:`~torchrl_cadm.envs.mujoco.steppers.MujocoBatchStepper` steps all envs at once
     with the class's batched counterparts, which give the same results bit for bit (tested per class):
 
     * :meth:`batch_ctrl` -- the simulator's ``ctrl`` ``[n, nu]`` from the agent's actions ``[n, nu]`` (float64);
@@ -135,7 +135,7 @@ def _obs(*columns, n: int, obs_dim: int) -> np.ndarray:
     return out
 
 
-class _ForwardVelocityMixin(_CaDMMujocoMixin):
+class _ForwardVelocityMixin(CaDMMujocoEnv):
     """Observation ``[x-velocity over the last step, qpos[skipped_qpos:], qvel]``, the velocity 0 at reset."""
 
     obs_dim: int
@@ -246,7 +246,7 @@ class CaDMAntEnv(_ForwardVelocityMixin, AntEnv):
         return cls.batch_observation(velocity, qpos, qvel), reward
 
 
-class CaDMSlimHumanoidEnv(_CaDMMujocoMixin, HumanoidEnv):
+class CaDMSlimHumanoidEnv(CaDMMujocoEnv, HumanoidEnv):
     """Gymnasium's humanoid (timestep 0.003, frame_skip 5) with the 45-d SlimHumanoid observation.
 
     The action space is ``[-1, 1]^17``; the simulator receives ``ctrl = 0.4 * clip(a, -1, 1)`` (the

@@ -1,6 +1,6 @@
 """Steppers of the dm_control tasks for :class:`~torchrl_cadm.envs.FusedTaskEnv`.
 
-:class:`DMCLoopStepper` steps each suite environment directly (as :class:`~torchrl_cadm.envs.dmc.FlatDMControlEnv`
+:class:`DMCLoopStepper` steps each suite environment directly (as :class:`~torchrl_cadm.envs.dmc.sims.FlatDMControlEnv`
 does inside TorchRL's ``DMControlEnv``: warnings cleared, physics errors logged rather than raised, the observation
 dict flattened in the suite's key order into float32, ``LAST`` time steps read as truncation when the discount is 1
 and termination otherwise), without the TorchRL wrapper's tensordict work per simulator.
@@ -23,7 +23,7 @@ from dm_control.suite import base as suite_base
 from dm_control.utils import rewards as dm_rewards
 from dm_env import StepType
 
-from torchrl_cadm.envs.dmc import FlatDMControlEnv
+from torchrl_cadm.envs.dmc.sims import FlatDMControlEnv
 
 
 def _check_handles(handles) -> tuple:
@@ -36,7 +36,7 @@ class DMCLoopStepper:
     """Step ``FlatDMControlEnv`` handles through their suite environments, into batched numpy arrays.
 
     Args:
-        handles: the simulators' :class:`~torchrl_cadm.envs.dmc.FlatDMControlEnv` (one task).
+        handles: the simulators' :class:`~torchrl_cadm.envs.dmc.sims.FlatDMControlEnv` (one task).
 
     Example:
         >>> from torchrl_cadm.envs import get_task
@@ -186,7 +186,7 @@ class DMCDirectStepper(DMCLoopStepper):
     warnings are read (not raised) as :class:`DMCLoopStepper` does. Use :meth:`supports` to check a set of handles.
 
     Args:
-        handles: the simulators' :class:`~torchrl_cadm.envs.dmc.FlatDMControlEnv` (one task).
+        handles: the simulators' :class:`~torchrl_cadm.envs.dmc.sims.FlatDMControlEnv` (one task).
 
     Example:
         >>> from torchrl_cadm.envs import get_task

@@ -5,13 +5,14 @@ gymnasium ids ``torchrl_cadm/<Task>-v0``.
 """
 
 from torchrl_cadm.envs import classic, dmc, mujoco  # noqa: F401  (importing a family registers its tasks)
-from torchrl_cadm.envs.factory import BACKENDS, default_backend, make_env, make_single_env
+from torchrl_cadm.envs.factory import BACKENDS, default_backend, make_env
 from torchrl_cadm.envs.fused import FusedTaskEnv
 from torchrl_cadm.envs.guard import InstabilityGuard
 from torchrl_cadm.envs.history import TransitionHistory
 from torchrl_cadm.envs.presets import REGIMES, TASK_PRESETS
 from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners, sample_parameters
 from torchrl_cadm.envs.registration import register_gymnasium_envs
+from torchrl_cadm.envs.serial import make_single_env
 from torchrl_cadm.envs.task import Task, check_regime, get_task, register_task, task_names
 
 register_gymnasium_envs()

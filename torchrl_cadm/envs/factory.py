@@ -2,36 +2,13 @@
 
 from __future__ import annotations
 
-import functools
-
 import torch
-from torchrl.envs import Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase
 
 from torchrl_cadm.envs.fused import FusedTaskEnv
-from torchrl_cadm.envs.guard import InstabilityGuard
-from torchrl_cadm.envs.history import TransitionHistory
-from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners
-from torchrl_cadm.envs.task import Task, check_regime, get_task, registered_tasks
-
-
-def make_single_env(task: Task | str, regime="train", device="cpu") -> TransformedEnv:
-    """One randomized env: ``task.make_base_env()`` + :class:`RandomizePhysics` + :class:`InstabilityGuard`.
-
-    Args:
-        task: a :class:`Task` or its name.
-        regime: regime name or custom corners (see :func:`~torchrl_cadm.envs.randomize.regime_corners`).
-        device: torch device of the env.
-
-    Example:
-        >>> env = make_single_env("pendulum", "extreme")
-        >>> _ = env.set_seed(0)
-        >>> sorted(env.reset()["physics"].keys())
-        ['length', 'mass']
-    """
-    task = get_task(task)
-    base = task.make_base_env(device)
-    transforms = Compose(RandomizePhysics(task, regime, base_env=base), InstabilityGuard(task, base_env=base))
-    return TransformedEnv(base, transforms)
+from torchrl_cadm.envs.randomize import regime_corners
+from torchrl_cadm.envs.serial import make_serial_env
+from torchrl_cadm.envs.task import Task, check_regime, get_task
 
 
 def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | None = 0,
@@ -39,8 +16,9 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
              mp_start_method: str | None = None, backend: str | None = None) -> EnvBase:
     """Build the batched env of a task: ``num_envs`` randomized workers, history, step counting.
 
-    Layout (``backend="serial"`` / ``"parallel"``): ``TransformedEnv(SerialEnv|ParallelEnv(num_envs,
-    make_single_env), Compose(TransitionHistory, StepCounter(max_steps=task.episode_length), InitTracker()))``.
+    Layout (``backend="serial"`` / ``"parallel"``, :func:`~torchrl_cadm.envs.serial.make_serial_env`):
+    ``TransformedEnv(SerialEnv|ParallelEnv(num_envs, make_single_env), Compose(TransitionHistory,
+    StepCounter(max_steps=task.episode_length), InitTracker()))``.
     ``backend="fused"`` (the default where supported, see :func:`default_backend`) gives a
     :class:`~torchrl_cadm.envs.fused.FusedTaskEnv`: the same keys, specs and, for the same seed and actions, the
     same values, with the whole stack in one hand-written batched step (every registered task; a custom task
@@ -85,20 +63,9 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
     backend = _check_backend(backend, parallel, task)
     if backend == "fused":
         env = FusedTaskEnv(task, regime, num_envs, device=device, history_length=history_length)
-        if seed is not None:
-            env.set_seed(seed)
-        return env
-    create = functools.partial(make_single_env, task.name if _is_registered(task) else task, regime, device)
-    if backend == "parallel":
-        extra = {} if mp_start_method is None else {"mp_start_method": mp_start_method}
-        batched = ParallelEnv(num_envs, create, device=device, **extra)
     else:
-        batched = SerialEnv(num_envs, create, device=device)
-    transforms = []
-    if history_length > 0:
-        transforms.append(TransitionHistory(history_length, task.obs_dim, task.action_dim))
-    transforms += [StepCounter(max_steps=task.episode_length), InitTracker()]
-    env = TransformedEnv(batched, Compose(*transforms))
+        env = make_serial_env(task, regime, num_envs, device, history_length, parallel=backend == "parallel",
+                              mp_start_method=mp_start_method)
     if seed is not None:
         env.set_seed(seed)
     return env
@@ -128,6 +95,3 @@ def _check_backend(backend: str | None, parallel: bool, task: Task) -> str:
         raise ValueError(f"parallel=True contradicts backend={backend!r}; pass only backend")
     return backend
 
-
-def _is_registered(task: Task) -> bool:
-    return registered_tasks().get(task.name) is type(task)

@@ -19,9 +19,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.base import NO_DEFAULT
 from torchrl.envs import EnvBase
 
-from torchrl_cadm.envs.task import Task, get_task
 from torchrl_cadm.envs.randomize import draw_parameters, regime_corners
+from torchrl_cadm.envs.serial import make_serial_env
 from torchrl_cadm.envs.steppers import make_stepper
+from torchrl_cadm.envs.task import Task, get_task
 
 _REUSED = ("observation", "step_count")  # emitted root entries read back (by identity) at the next step
 _HISTORY_SLOTS = (("observation_delta", "delta"), ("action", "hist_action"), ("mask", "mask"))
@@ -44,14 +45,15 @@ class FusedTaskEnv(EnvBase):
     (non-finite observation / reward or ``task.unstable``: observation replaced by the last finite one, reward
     0, ``truncated`` and ``done`` set, a ``RuntimeWarning``); the last ``history_length`` transitions under
     ``("history", ...)``; ``step_count`` with truncation at ``task.episode_length``; ``is_init``. The specs
-    are copied from a one-env ``make_env`` built once at construction, so they cannot drift apart.
+    are copied from a one-env serial ``make_env`` (:func:`~torchrl_cadm.envs.serial.make_serial_env`) built once
+    at construction, so they cannot drift apart.
 
     ``set_seed(s)`` seeds simulator ``i`` with the ``i``-th seed of TorchRL's seed chain, as ``SerialEnv``
     does: the same seed gives the same parameter sequences and initial states as the serial backend.
     Tasks built on gymnasium simulators and the dm_control suite tasks are supported (:meth:`supports`).
 
-    The simulators are stepped by the batched stepper of their family (:mod:`torchrl_cadm.envs.steppers`:
-    MuJoCo envs through their ``MjData`` with batched observations and rewards, classic-control envs with one
+    The simulators are stepped by the batched stepper of their family (``task.make_stepper``, see
+    :func:`~torchrl_cadm.envs.steppers.make_stepper`: MuJoCo envs through their ``MjData`` with batched observations and rewards, classic-control envs with one
     numpy step for all, dm_control suite envs directly), or one by one through their gymnasium ``step`` for any
     other env class. The classic-control stepper keeps the simulators' physics attributes and state as arrays
     between resets: physics changed on a handle (``task.set_physics``) between resets takes effect at the
@@ -129,17 +131,14 @@ class FusedTaskEnv(EnvBase):
 
     @staticmethod
     def supports(task: Task | str) -> bool:
-        """Whether the task can be fused: it is built on a gymnasium simulator (``task.gym_id`` is not ``None``)
-        or is a dm_control suite task (:class:`~torchrl_cadm.envs.dmc.tasks.DMCTask`).
+        """Whether the task can be fused (``task.fusable``: it is built on a gymnasium simulator, or it is a
+        dm_control suite task).
 
         Example:
             >>> FusedTaskEnv.supports("halfcheetah"), FusedTaskEnv.supports("dmc_cheetah_run")
             (True, True)
         """
-        from torchrl_cadm.envs.dmc.tasks import DMCTask
-
-        task = get_task(task)
-        return task.gym_id is not None or isinstance(task, DMCTask)
+        return get_task(task).fusable
 
     @property
     def handles(self) -> tuple:
@@ -148,10 +147,7 @@ class FusedTaskEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def _copy_specs(self, regime) -> None:
-        from torchrl_cadm.envs.factory import make_env
-
-        probe = make_env(self.task, regime, num_envs=1, seed=None, history_length=self.history_length,
-                         backend="serial")
+        probe = make_serial_env(self.task, regime, num_envs=1, history_length=self.history_length)
         n = self.num_envs
         cpu = torch.device("cpu")
 

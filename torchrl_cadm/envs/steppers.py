@@ -4,10 +4,10 @@ Every stepper has ``step(commands) -> (obs [n, obs_dim] float32, reward [n], ter
 unstable [n])`` (bool flags; ``unstable`` is what ``task.unstable`` reports for each simulator) and
 ``after_reset(rows)``, called after the simulators ``rows`` were reset one by one; a stepper may define
 ``reset_sim(i) -> obs`` when its simulators are not gymnasium envs (dm_control). ``commands`` are the agent's
-actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` picks the batched
-stepper of the simulators' family when there is one (:class:`~torchrl_cadm.envs.mujoco.steppers.MujocoBatchStepper`,
-or :class:`BatchedSimStepper` for :class:`BatchSteppedEnv` classes such as the classic-control envs), else
-:class:`LoopStepper`, which calls each simulator's gymnasium ``step``.
+actions as a numpy array (category indices for discrete tasks). :func:`make_stepper` takes the task's own
+batched stepper (:meth:`Task.make_stepper <torchrl_cadm.envs.task.Task.make_stepper>`: the MuJoCo and dm_control
+families have one), else :class:`BatchedSimStepper` for :class:`BatchSteppedEnv` classes such as the
+classic-control envs, else :class:`LoopStepper`, which calls each simulator's gymnasium ``step``.
 """
 
 from __future__ import annotations
@@ -166,8 +166,14 @@ class LoopStepper:
         """Called after the simulators ``rows`` were reset (nothing to do: the loop reads each simulator)."""
 
 
-class _UnstableOverride:
-    """A batched stepper whose task overrides ``unstable``: the task's own check replaces the stepper's."""
+class UnstableOverride:
+    """A batched stepper whose ``unstable`` flags are replaced by the task's own check of each handle.
+
+    Args:
+        stepper: the batched stepper.
+        task: the task (a subclass that overrides ``unstable``).
+        handles: the simulators' TorchRL wrappers (what ``task.unstable`` takes).
+    """
 
     def __init__(self, stepper, task: Task, handles):
         self.stepper, self.task, self.handles = stepper, task, list(handles)
@@ -181,29 +187,37 @@ class _UnstableOverride:
         self.stepper.after_reset(rows)
 
 
+def with_task_unstable(stepper, task: Task, handles, reproduced):
+    """``stepper``, whose ``unstable`` flags are what the function ``reproduced`` reports, made to report what
+    ``task.unstable`` does: ``stepper`` itself when the task's class keeps ``reproduced``, else an
+    :class:`UnstableOverride` of it.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> task = get_task("pendulum")
+        >>> handles = [task.make_base_env()]
+        >>> stepper = BatchedSimStepper([task.gym_env(h) for h in handles])
+        >>> with_task_unstable(stepper, task, handles, Task.unstable) is stepper
+        True
+    """
+    if type(task).unstable is reproduced:
+        return stepper
+    return UnstableOverride(stepper, task, handles)
+
+
 def make_stepper(task: Task, handles, sims):
-    """The fastest stepper that gives ``sims``' own results: a family's batched stepper, else :class:`LoopStepper`.
+    """The fastest stepper that gives ``sims``' own results: the task's batched stepper
+    (:meth:`~torchrl_cadm.envs.task.Task.make_stepper`), else :class:`BatchedSimStepper` where it
+    :meth:`~BatchedSimStepper.supports` them, else :class:`LoopStepper`.
 
     Args:
         task: the task.
         handles: the simulators' TorchRL wrappers.
         sims: the gymnasium envs inside ``handles`` (as ``task.gym_env(handle)``).
     """
-    from torchrl_cadm.envs.dmc.tasks import DMCTask
-    from torchrl_cadm.envs.mujoco.steppers import MujocoBatchStepper
-    from torchrl_cadm.envs.mujoco.tasks import MujocoTask
-
-    if isinstance(task, DMCTask):
-        from torchrl_cadm.envs.dmc.steppers import DMCDirectStepper, DMCLoopStepper
-
-        dmc_stepper = DMCDirectStepper if DMCDirectStepper.supports(handles) else DMCLoopStepper
-        stepper, own_unstable = dmc_stepper(handles), MujocoTask.unstable
-    elif isinstance(task, MujocoTask) and MujocoBatchStepper.supports(sims):
-        stepper, own_unstable = MujocoBatchStepper(sims), MujocoTask.unstable
-    elif BatchedSimStepper.supports(sims):
-        stepper, own_unstable = BatchedSimStepper(sims), Task.unstable
-    else:
-        return LoopStepper(task, handles, sims)
-    if type(task).unstable is not own_unstable:
-        stepper = _UnstableOverride(stepper, task, handles)
-    return stepper
+    stepper = task.make_stepper(handles, sims)
+    if stepper is not None:
+        return stepper
+    if BatchedSimStepper.supports(sims):
+        return with_task_unstable(BatchedSimStepper(sims), task, handles, Task.unstable)
+    return LoopStepper(task, handles, sims)

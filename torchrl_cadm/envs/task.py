@@ -117,6 +117,25 @@ class Task(abc.ABC):
         """The gymnasium env inside ``base_env`` (what :meth:`set_physics` changes), for the gymnasium wrapper."""
         return base_env._env
 
+    @property
+    def fusable(self) -> bool:
+        """Whether :class:`~torchrl_cadm.envs.FusedTaskEnv` can hold the task's simulators (default: the task is
+        built on a gymnasium env, :attr:`gym_id` is not ``None``)."""
+        return self.gym_id is not None
+
+    def make_stepper(self, handles, sims):
+        """The batched stepper of the task's family for the simulators of a fused env, or ``None`` (default).
+
+        Without one, :func:`~torchrl_cadm.envs.steppers.make_stepper` picks a generic stepper. A stepper returned
+        here must report as ``unstable`` what :meth:`unstable` reports for each handle
+        (:func:`~torchrl_cadm.envs.steppers.with_task_unstable` keeps that when a subclass overrides it).
+
+        Args:
+            handles: the simulators' TorchRL wrappers (from :meth:`make_base_env`).
+            sims: the simulators inside ``handles`` (as :meth:`gym_env` gives them).
+        """
+        return None
+
     # ---------------------------------------------------------------- torch functions
     @abc.abstractmethod
     def reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:

@@ -25,13 +25,12 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 
-from torchrl_cadm.envs.task import Task
-from torchrl_cadm.envs.factory import make_single_env
 from torchrl_cadm.envs.fused import FusedTaskEnv
-from torchrl_cadm.envs.history import TransitionHistory
 from torchrl_cadm.envs.randomize import regime_corners
+from torchrl_cadm.envs.serial import batch_transforms, make_single_env
+from torchrl_cadm.envs.task import Task
 
 
 def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, *, history_length: int,
@@ -62,9 +61,7 @@ def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, 
         return env, layout
     makers = [functools.partial(make_single_env, task.name, [corner], device) for _, _, corner in layout]
     batched = SerialEnv(len(makers), makers, device=device)
-    transforms = [TransitionHistory(history_length, task.obs_dim, task.action_dim)] if history_length > 0 else []
-    transforms += [StepCounter(max_steps=task.episode_length), InitTracker()]
-    return TransformedEnv(batched, Compose(*transforms)), layout
+    return TransformedEnv(batched, batch_transforms(task, history_length)), layout
 
 
 @torch.no_grad()

@@ -29,8 +29,9 @@ import numpy as np
 import torch
 
 from torchrl_cadm.envs.dmc.sims import FlatDMControlEnv
-from torchrl_cadm.envs.mujoco.tasks import MassDampingTask
+from torchrl_cadm.envs.mujoco.tasks import MassDampingTask, MujocoTask
 from torchrl_cadm.envs.presets import DMC_PRESETS
+from torchrl_cadm.envs.steppers import with_task_unstable
 from torchrl_cadm.envs.task import check_regime, host_device, register_task
 
 
@@ -59,6 +60,7 @@ class DMCTask(MassDampingTask):
     task: str
     speed_index: int
     reward_is_exact = False
+    fusable = True
 
     def regime_corners(self, regime: str) -> list[dict[str, list]]:
         return DMC_PRESETS[self.name]["regimes"][check_regime(regime)]
@@ -68,6 +70,14 @@ class DMCTask(MassDampingTask):
 
     def make_gym_env(self, **kwargs):
         raise ValueError(f"{self.name!r} is a dm_control task and has no gymnasium env; use make_base_env")
+
+    def make_stepper(self, handles, sims):
+        """A :class:`~torchrl_cadm.envs.dmc.steppers.DMCDirectStepper` for the suite tasks it knows, else a
+        :class:`~torchrl_cadm.envs.dmc.steppers.DMCLoopStepper`."""
+        from torchrl_cadm.envs.dmc.steppers import DMCDirectStepper, DMCLoopStepper  # loads dm_control's suite
+
+        stepper = DMCDirectStepper if DMCDirectStepper.supports(handles) else DMCLoopStepper
+        return with_task_unstable(stepper(handles), self, handles, MujocoTask.unstable)
 
     def _sim(self, base_env):
         env = base_env

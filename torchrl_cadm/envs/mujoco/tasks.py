@@ -41,7 +41,9 @@ from torchrl_cadm.envs.mujoco.sims import (
     CaDMSlimHumanoidEnv,
     unwrap_mujoco_env,
 )
+from torchrl_cadm.envs.mujoco.steppers import MujocoBatchStepper
 from torchrl_cadm.envs.presets import TASK_PRESETS
+from torchrl_cadm.envs.steppers import with_task_unstable
 from torchrl_cadm.envs.task import Task, host_device, register_task
 
 
@@ -109,6 +111,12 @@ class MujocoTask(Task):
         """True if MuJoCo warned during the last step or the state is not finite."""
         env = self._sim(base_env)
         return bool(env.last_step_warned or not env.state_is_finite())
+
+    def make_stepper(self, handles, sims):
+        """A :class:`~torchrl_cadm.envs.mujoco.steppers.MujocoBatchStepper` of ``sims`` where it supports them."""
+        if not MujocoBatchStepper.supports(sims):
+            return None
+        return with_task_unstable(MujocoBatchStepper(sims), self, handles, MujocoTask.unstable)
 
     def _sim(self, base_env):
         """The simulator object holding ``model``, ``data`` and the nominal physics."""

@@ -53,9 +53,9 @@ class FusedTaskEnv(EnvBase):
     Tasks built on gymnasium simulators and the dm_control suite tasks are supported (:meth:`supports`).
 
     The simulators are stepped by the batched stepper of their family (``task.make_stepper``, see
-    :func:`~torchrl_cadm.envs.steppers.make_stepper`: MuJoCo envs through their ``MjData`` with batched observations and rewards, classic-control envs with one
-    numpy step for all, dm_control suite envs directly), or one by one through their gymnasium ``step`` for any
-    other env class. The classic-control stepper keeps the simulators' physics attributes and state as arrays
+    :func:`~torchrl_cadm.envs.steppers.make_stepper`: MuJoCo envs through their ``MjData`` with batched
+    observations and rewards, classic-control envs with one numpy step for all, dm_control suite envs directly),
+    or one by one through their gymnasium ``step`` for any other env class. The classic-control stepper keeps the simulators' physics attributes and state as arrays
     between resets: physics changed on a handle (``task.set_physics``) between resets takes effect at the
     simulator's next reset there (the MuJoCo and dm_control steppers read the model at every step).
 

@@ -1,4 +1,5 @@
-"""The :class:`Task` interface: one benchmark task, its physics parameters and its batched torch functions.
+"""The :class:`Task` interface (one benchmark task, its physics parameters and its batched torch functions) and
+the registry of tasks.
 
 A task knows how to build its bare simulator as a TorchRL env, how to read and write its physics
 parameters on that simulator, and how to compute its reward / termination / model pre- and
@@ -116,6 +117,25 @@ class Task(abc.ABC):
         """The gymnasium env inside ``base_env`` (what :meth:`set_physics` changes), for the gymnasium wrapper."""
         return base_env._env
 
+    @property
+    def fusable(self) -> bool:
+        """Whether :class:`~torchrl_cadm.envs.FusedTaskEnv` can hold the task's simulators (default: the task is
+        built on a gymnasium env, :attr:`gym_id` is not ``None``)."""
+        return self.gym_id is not None
+
+    def make_stepper(self, handles, sims):
+        """The batched stepper of the task's family for the simulators of a fused env, or ``None`` (default).
+
+        Without one, :func:`~torchrl_cadm.envs.steppers.make_stepper` picks a generic stepper. A stepper returned
+        here must report as ``unstable`` what :meth:`unstable` reports for each handle
+        (:func:`~torchrl_cadm.envs.steppers.with_task_unstable` keeps that when a subclass overrides it).
+
+        Args:
+            handles: the simulators' TorchRL wrappers (from :meth:`make_base_env`).
+            sims: the simulators inside ``handles`` (as :meth:`gym_env` gives them).
+        """
+        return None
+
     # ---------------------------------------------------------------- torch functions
     @abc.abstractmethod
     def reward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
@@ -175,20 +195,34 @@ def check_regime(regime: str) -> str:
 
 
 _TASKS: dict[str, type[Task]] = {}
-
-
 _REGISTER_HOOKS: list = []
 
 
 def register_task(cls: type[Task]) -> type[Task]:
     """Class decorator adding a :class:`Task` subclass to the registry under ``cls.name``.
 
-    Callbacks in ``_REGISTER_HOOKS`` (the gymnasium registration) are called with the new class.
+    The hooks given to :func:`on_task_registered` (the gymnasium registration) are called with the new class.
     """
     _TASKS[cls.name] = cls
     for hook in _REGISTER_HOOKS:
         hook(cls)
     return cls
+
+
+def on_task_registered(hook) -> None:
+    """Call ``hook(cls)`` for every task class :func:`register_task` registers from now on (once per hook)."""
+    if hook not in _REGISTER_HOOKS:
+        _REGISTER_HOOKS.append(hook)
+
+
+def registered_tasks() -> dict[str, type[Task]]:
+    """The registered task classes by name, sorted by name (a copy: registering goes through :func:`register_task`).
+
+    Example:
+        >>> registered_tasks()["pendulum"].__name__
+        'PendulumTask'
+    """
+    return {name: _TASKS[name] for name in task_names()}
 
 
 def task_names() -> list[str]:

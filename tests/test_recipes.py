@@ -212,6 +212,26 @@ def test_hydra_configs_match_the_schema_and_compose():
         assert (ROOT / "recipes" / f"{method}.py").exists()
 
 
+@pytest.mark.parametrize("recipe, args, message", [
+    ("pets", ["planner.candidatez=3"], "unknown config key 'planner.candidatez'; valid keys in planner: alpha,"),
+    ("pets", ["preset=fast"], "unknown preset 'fast'; valid presets: paper, cpu, tiny"),
+    ("pets", ["method=cadm_vanilla"], "recipes/pets.py runs method 'pets'"),
+    ("ppo", ["optim.lrr=1"], "unknown config key 'optim.lrr'; valid keys in optim: anneal,"),
+])
+def test_cli_names_the_valid_keys_of_an_unknown_one(recipe, args, message):
+    proc = subprocess.run([sys.executable, f"recipes/{recipe}.py", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert f"config error: {message}" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_presets_are_the_preset_files():
+    from torchrl_cadm.training.config import PRESETS
+
+    files = {p.stem for p in (ROOT / "torchrl_cadm" / "conf" / "preset").glob("*.yaml")}
+    assert files == set(PRESETS)
+
+
 def test_cli_reports_bad_value_without_traceback():
     proc = subprocess.run([sys.executable, "recipes/pets.py", "protocol.episodes_per_iteration=-1"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)

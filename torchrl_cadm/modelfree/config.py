@@ -23,6 +23,7 @@ from omegaconf import OmegaConf
 
 from torchrl_cadm import conf
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
+from torchrl_cadm.training.config import check_keys
 
 #: the row of each method in the paper's Table 2
 METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC",
@@ -61,16 +62,6 @@ def _merge(base: dict, update: Mapping) -> dict:
     return out
 
 
-def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
-    for key, value in cfg.items():
-        if key not in schema:
-            raise ValueError(f"unknown config key {where + str(key)!r}; valid keys: {', '.join(sorted(schema))}")
-        if isinstance(schema[key], dict):
-            if not isinstance(value, Mapping):
-                raise ValueError(f"config key {where + key!r} must be a group with keys {', '.join(schema[key])}")
-            _check_keys(value, schema[key], where + key + ".")
-
-
 def _require(cond: bool, message: str) -> None:
     if not cond:
         raise ValueError(message)
@@ -90,7 +81,7 @@ def resolve_ppo_config(cfg: Mapping | None = None) -> dict:
     cfg = dict(cfg or {})
     cfg.pop("hydra", None)
     defaults = ppo_defaults()
-    _check_keys(cfg, defaults)
+    check_keys(cfg, defaults)
     out = _merge(defaults, cfg)
     validate_ppo_config(out)
     return out

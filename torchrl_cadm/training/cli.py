@@ -28,6 +28,8 @@ import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 
+from torchrl_cadm.training.overrides import check_overrides
+
 EXIT_BAD_CONFIG = 2
 EXIT_INTERRUPTED = 130
 #: the key a sweep cell comes in (``+cell={key:value,...}``)
@@ -164,9 +166,17 @@ def hydra_main(config_name: str, script_file: str,
     config_path = os.path.join(os.path.dirname(os.path.abspath(script_file)), "config")
 
     @hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")
-    def main(cfg) -> None:
+    def hydra_app(cfg) -> None:
         argv = _job_argv(script_file)
         run_config(cfg, train_fn, argv=argv, multirun=argv is not None)
+
+    def main() -> None:
+        try:  # before hydra composes: its own message for an unknown key is a traceback with exit code 1
+            check_overrides(config_name, sys.argv[1:])
+        except ValueError as err:
+            print(f"[torchrl_cadm] config error: {err}", file=sys.stderr, flush=True)
+            raise SystemExit(EXIT_BAD_CONFIG) from None
+        hydra_app()
 
     return main
 

@@ -63,7 +63,9 @@ def config_schema() -> dict:
     return OmegaConf.to_container(conf.load("model_based.yaml"), resolve=False)
 
 
-def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
+def check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
+    """Raise a :class:`ValueError` naming the valid keys when ``cfg`` holds a key ``schema`` has not (an empty group
+    of ``schema`` is free-form)."""
     for key, value in cfg.items():
         if key not in schema:
             valid = ", ".join(sorted(schema))
@@ -76,7 +78,7 @@ def _check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
                 continue
             if not isinstance(value, Mapping):
                 raise ValueError(f"config key {where + key!r} must be a group with keys {', '.join(schema[key])}")
-            _check_keys(value, schema[key], where + key + ".")
+            check_keys(value, schema[key], where + key + ".")
 
 
 def preset_values(preset: str, task: str, method: str) -> dict:
@@ -122,7 +124,7 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
     cfg = dict(cfg or {})
     cfg.pop("hydra", None)
     schema = config_schema()
-    _check_keys(cfg, schema)
+    check_keys(cfg, schema)
     top = {key: cfg.get(key, schema[key]) for key in schema if key not in GROUPS}
     for key, choices in (("preset", PRESETS), ("logger", LOGGERS)):
         if top[key] not in choices:

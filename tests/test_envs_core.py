@@ -1,7 +1,10 @@
 """Randomization, seeding, make_env, the instability guard, bad input and gymnasium registration."""
 
 import itertools
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -21,6 +24,7 @@ from torchrl_cadm.envs import (
 from torchrl_cadm.envs.classic import PendulumTask, RandomPendulumEnv
 from torchrl_cadm.envs.registration import gym_id
 
+ROOT = Path(__file__).resolve().parents[1]
 TASK_REGIMES = list(itertools.product(task_names(), REGIMES))
 
 
@@ -143,6 +147,25 @@ def test_gymnasium_ids_and_same_draws_as_torchrl():
     obs, reward, terminated, truncated, info = genv.step(np.zeros(1, dtype=np.float32))
     assert obs.shape == (3,) and "physics" in info
     assert genv.unwrapped.m == pytest.approx(g_seq[-1][0])
+
+
+def test_importing_the_package_registers_the_gymnasium_ids_without_torch():
+    code = ("import sys, torchrl_cadm, gymnasium; assert 'torch' not in sys.modules; "
+            "gymnasium.make('torchrl_cadm/Pendulum-v0').reset(seed=0)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_the_package_id_table_is_what_the_tasks_register(monkeypatch):
+    import torchrl_cadm
+    from torchrl_cadm.envs import register_gymnasium_envs
+
+    static = {i: gymnasium.spec(i) for i in torchrl_cadm.GYMNASIUM_IDS}
+    for env_id in static:
+        monkeypatch.delitem(gymnasium.registry, env_id)
+    registered = register_gymnasium_envs()
+    assert sorted(registered) == sorted(static)
+    assert {i: gymnasium.spec(i) for i in registered} == static
 
 
 @pytest.mark.parametrize("env_id", sorted({gym_id(n) for n in task_names()} - {None}))

@@ -1,5 +1,6 @@
-"""The README's Python example must run as written."""
+"""The README's Python example runs as written, and the run times it quotes are those of the committed runs."""
 
+import json
 import re
 from pathlib import Path
 
@@ -12,3 +13,43 @@ def test_readme_example_runs(capsys):
     exec(compile(blocks[0], str(README), "exec"), {"__name__": "readme_example"})
     lines = [line for line in capsys.readouterr().out.splitlines() if "held-out loss" in line]
     assert len(lines) == 2 and lines[-1].startswith("400 frames")
+
+
+RUNS = README.parent / "benchmarks" / "results" / "table1_runs"
+
+
+def _wall_times(pattern: str) -> list[float]:
+    paths = sorted(README.parent.glob(pattern))
+    assert paths, f"no committed runs match {pattern}"
+    return [json.loads(p.read_text())["metadata"]["wall_time_s"] for p in paths]
+
+
+def _table_rows(text: str, header: str) -> list[list[str]]:
+    lines = text[text.index(header):].splitlines()[2:]
+    rows = []
+    for line in lines:
+        if not line.startswith("|"):
+            break
+        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+    return rows
+
+
+def test_wall_times_are_those_of_the_committed_runs():
+    text = README.read_text()
+    checked = 0
+    for recipe, tasks, preset, times in _table_rows(text, "| recipe | task | preset | wall time |"):
+        if preset != "cpu":  # the other rows (tiny) have no committed runs
+            continue
+        ranges = re.findall(r"(\d+)-(\d+) s", times)
+        names = tasks.split(" / ")
+        assert len(ranges) == len(names), (recipe, tasks, times)
+        for task, quoted in zip(names, ranges):
+            seconds = _wall_times(f"{RUNS.relative_to(README.parent)}/{recipe.strip('`')[:-3]}-{task}-cpu-s*.json")
+            assert (round(min(seconds)), round(max(seconds))) == tuple(map(int, quoted)), (recipe, task)
+            checked += 1
+    assert checked >= 14
+    sentences = re.findall(r"(\d+)-(\d+) minutes in the committed runs `([^`]+)`", re.sub(r"\s+", " ", text))
+    assert len(sentences) >= 2, "the README quotes no run time from the committed runs"
+    for low, high, pattern in sentences:
+        seconds = _wall_times(pattern)
+        assert (round(min(seconds) / 60), round(max(seconds) / 60)) == (int(low), int(high)), pattern

@@ -332,7 +332,9 @@ def test_k_step_paths_agree_on_a_real_model(pendulum_data):
 
 # ---------------------------------------------------------------- figures and the CLI end to end
 from torchrl_cadm.analysis import plots  # noqa: E402
+from torchrl_cadm.analysis import run as run_module  # noqa: E402
 from torchrl_cadm.analysis.__main__ import main as cli_main  # noqa: E402
+from torchrl_cadm.analysis.run import context_report  # noqa: E402
 
 
 def test_plots_save_files(tmp_path):
@@ -350,6 +352,50 @@ def test_plots_save_files(tmp_path):
     plots.close(fig)
     fig = plots.plot_rollout(torch.zeros(5, 4), torch.zeros(5, 4), path=str(tmp_path / "r.png"))
     assert sum(ax.get_visible() for ax in fig.axes) == 4 and (tmp_path / "r.png").exists()
+    plots.close(fig)
+
+
+def _flat_contexts(spread_2: float, n: int = 400) -> ContextSamples:
+    """Contexts on an ellipse with spreads 1 and ``spread_2`` along its axes (exact PCA variance shares)."""
+    theta = torch.linspace(0, 2 * math.pi, n + 1)[:-1]
+    context = torch.stack([torch.cos(theta), spread_2 * torch.sin(theta)], 1) @ torch.tensor([[0.6, 0.8], [-0.8, 0.6]])
+    return ContextSamples(context, {"mass": theta}, torch.arange(n) // 8, torch.arange(n) % 2, ("train", "moderate"))
+
+
+def _context_figures(monkeypatch, samples, tmp_path, **kwargs):
+    """The figures :func:`context_report` writes, kept open."""
+    figures = []
+    monkeypatch.setattr(plots, "close", figures.append)
+    context_report(samples, out_dir=str(tmp_path), title="contexts", **kwargs)
+    return figures
+
+
+def _shown_spread_ratio(ax) -> float:
+    """Height over width of the scattered points as drawn (display units)."""
+    ax.figure.canvas.draw()
+    pts = ax.transData.transform(ax.collections[0].get_offsets())
+    extent = pts.max(0) - pts.min(0)
+    return float(extent[1] / extent[0])
+
+
+def test_pca_title_gives_each_component_share_of_the_variance(monkeypatch, tmp_path):
+    (fig,) = _context_figures(monkeypatch, _flat_contexts(0.055), tmp_path, use_tsne=False)
+    assert fig.axes[0].get_title() == "PCA (PC1 99.7%, PC2 0.3% of the variance): mass"
+    (fig,) = _context_figures(monkeypatch, _flat_contexts(0.01), tmp_path, use_tsne=False)
+    assert fig.axes[0].get_title() == "PCA (PC1 100.0%, PC2 <0.1% of the variance): mass"
+
+
+def test_pca_panels_keep_the_spread_ratio_and_tsne_panels_fill_the_axes(monkeypatch, tmp_path):
+    samples = _flat_contexts(0.1)
+    monkeypatch.setattr(run_module, "tsne", lambda ctx, **kw: (ctx * torch.tensor([1.0, 0.1]), torch.arange(len(ctx))))
+    pca_fig, tsne_fig = _context_figures(monkeypatch, samples, tmp_path)
+    assert _shown_spread_ratio(pca_fig.axes[0]) == pytest.approx(0.1, rel=0.03)
+    assert tsne_fig.axes[0].get_aspect() == "auto" and _shown_spread_ratio(tsne_fig.axes[0]) > 0.5
+    g = torch.Generator().manual_seed(7)
+    points = torch.randn(200, 2, generator=g) * torch.tensor([5.0, 0.05])
+    fig = plots.plot_contexts({"PCA": points}, torch.rand(200, generator=g), equal_aspect=True)
+    spread = points.max(0).values - points.min(0).values
+    assert _shown_spread_ratio(fig.axes[0]) == pytest.approx(float(spread[1] / spread[0]), rel=0.03)
     plots.close(fig)
 
 

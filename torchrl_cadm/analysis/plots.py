@@ -34,7 +34,8 @@ def _finish(fig, path: str | None, dpi: int = 110):
 
 
 def plot_contexts(panels: Mapping[str, torch.Tensor], color, *, regime_index: torch.Tensor | None = None,
-                  regimes: Sequence[str] = (), color_label="", title: str = "", path: str | None = None):
+                  regimes: Sequence[str] = (), color_label="", title: str = "", equal_aspect: bool = False,
+                  path: str | None = None):
     """Scatter each 2-d embedding of ``panels`` (``{title: [N, 2]}``) coloured by a physics parameter.
 
     Args:
@@ -44,6 +45,8 @@ def plot_contexts(panels: Mapping[str, torch.Tensor], color, *, regime_index: to
         regimes: regime names for the legend.
         color_label: colour-bar label (e.g. ``"mass"``), or ``{panel title: label}``.
         title: figure title.
+        equal_aspect: one data unit is as long on both axes (for PCA, where a small second component should look
+            small); off for embeddings whose axes have no scale (t-SNE), which then fill the panel.
         path: save here (PNG) when given.
 
     Example:
@@ -65,6 +68,8 @@ def plot_contexts(panels: Mapping[str, torch.Tensor], color, *, regime_index: to
             sc = ax.scatter(pts[rows, 0], pts[rows, 1], c=c[rows], cmap="viridis", vmin=lo, vmax=hi, s=9,
                             alpha=0.75, marker=MARKERS[gi % len(MARKERS)], label=label, linewidths=0)  # fmt: skip
         ax.set_title(name)
+        if equal_aspect:
+            ax.set_aspect("equal", adjustable="datalim")
         ax.set_xticks([])
         ax.set_yticks([])
         if regime_index is not None and regimes:

@@ -118,14 +118,30 @@ def _has_contexts(encoder) -> bool:
     return encoder is not None and hasattr(encoder, "encode") and int(getattr(encoder, "context_dim", 0) or 0) > 0
 
 
-def _embedding_figure(method: str, points, colours, samples: ContextSamples, rows, title: str, path: str) -> str:
+def _embedding_figure(method: str, points, colours, samples: ContextSamples, rows, title: str, path: str,
+                      equal_aspect: bool = False) -> str:
     """One panel per parameter: ``points`` (rows ``rows`` of ``samples``) coloured by it; returns ``path``."""
     panels = {f"{method}: {n}": points for n in colours}
     fig = plots.plot_contexts(panels, {f"{method}: {n}": c[rows] for n, c in colours.items()},
                               regime_index=samples.regime_index[rows], regimes=samples.regimes,
-                              color_label={f"{method}: {n}": n for n in colours}, title=title, path=path)  # fmt: skip
+                              color_label={f"{method}: {n}": n for n in colours}, title=title,
+                              equal_aspect=equal_aspect, path=path)  # fmt: skip
     plots.close(fig)
     return path
+
+
+def _pca_title(ratios) -> str:
+    """The PCA panels' title: each component's share of the variance ``ratios``, one decimal, ``<0.1%`` below
+    0.001.
+
+    Example:
+        >>> _pca_title([0.9971, 0.0029])
+        'PCA (PC1 99.7%, PC2 0.3% of the variance)'
+        >>> _pca_title([0.99996, 0.00004])
+        'PCA (PC1 100.0%, PC2 <0.1% of the variance)'
+    """
+    shares = ", ".join(f"PC{i + 1} {'<0.1%' if v < 1e-3 else f'{v:.1%}'}" for i, v in enumerate(ratios))
+    return f"PCA ({shares} of the variance)"
 
 
 def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, use_tsne: bool = True,
@@ -148,12 +164,12 @@ def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, 
     colours = colour_values(samples.physics)
     emb = proj.projection if k == 2 else torch.cat([proj.projection, torch.zeros_like(proj.projection)], 1)
     if out_dir is not None:
-        var = ", ".join(f"{v:.0%}" for v in report["pca_explained_variance_ratio"])
         rows = torch.arange(len(samples))
         if len(samples) > scatter_points:  # a seeded subset keeps the figure small; the numbers use every row
             rows = torch.randperm(len(samples), generator=torch.Generator().manual_seed(seed))[:scatter_points]
-        report["files"].append(_embedding_figure(f"PCA ({var})", emb[rows], colours, samples, rows, title,
-                                                 os.path.join(out_dir, "contexts_pca.png")))  # fmt: skip
+        path = os.path.join(out_dir, "contexts_pca.png")
+        report["files"].append(_embedding_figure(_pca_title(report["pca_explained_variance_ratio"]), emb[rows],
+                                                 colours, samples, rows, title, path, equal_aspect=True))  # fmt: skip
     if use_tsne:
         try:
             points, rows = tsne(samples.context, max_points=tsne_points, seed=seed)

@@ -454,6 +454,16 @@ def test_cli_vanilla_dm_skips_contexts_and_writes_to_run_dir(tiny_runs, capsys):
     assert (run / "analysis" / "prediction_error.png").exists() and list(report["errors"]) == ["extreme"]
 
 
+def test_cli_says_why_tsne_was_skipped(tiny_runs, tmp_path, capsys, monkeypatch):
+    def no_sklearn(*args, **kwargs):
+        raise ImportError("t-SNE needs scikit-learn")
+
+    monkeypatch.setattr(run_module, "tsne", no_sklearn)
+    assert cli_main([str(tiny_runs / "cadm_vanilla"), "--regimes", "train", "--episodes", "2", "--horizons", "1",
+                     "--out", str(tmp_path), "--no-progress"]) == 0  # fmt: skip
+    assert "[analysis] t-SNE skipped: t-SNE needs scikit-learn" in capsys.readouterr().out
+
+
 def test_cli_clear_errors(tiny_runs, tmp_path, capsys):
     assert cli_main([str(tmp_path)]) == 2
     assert "not a run directory" in capsys.readouterr().err

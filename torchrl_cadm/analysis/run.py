@@ -320,7 +320,7 @@ def analyze_run(run_dir: str, *, regimes: Sequence[str] = ("train", "moderate", 
         out_dir: where to write (default ``<run_dir>/analysis``).
         argv: the command recorded in the metadata.
         device: where the models run.
-        verbose: print what was written (and why context panels were skipped).
+        verbose: print what was written (and why context panels or the t-SNE embedding were skipped).
         **kwargs: the other arguments of :func:`analyze_models`; ``steps`` and ``history_length`` default to the
             run's, ``seed`` to the run's seed + :data:`SEED_OFFSET`.
 
@@ -352,6 +352,8 @@ def analyze_run(run_dir: str, *, regimes: Sequence[str] = ("train", "moderate", 
     if verbose:
         if "skipped" in report["contexts"]:
             print(f"[analysis] {run.cfg['method']}: context panels skipped ({report['contexts']['skipped']})")
+        if isinstance(report["contexts"].get("tsne"), str):
+            print(f"[analysis] t-SNE {report['contexts']['tsne']}")
         print(f"[analysis] wrote {os.path.join(out_dir, ANALYSIS_NAME)} and {len(report['files'])} figures")
     return result
 

@@ -309,7 +309,13 @@ def _tiny_cfg(tmp_path, **over):
     return cfg
 
 
-def test_recipe_runs_end_to_end_and_resumes_from_its_checkpoint(tmp_path):
+def test_recipe_runs_end_to_end_and_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    from torchrl_cadm.training import run_dir as rd
+
+    curves = []
+    plot = rd.plot_learning_curve
+    monkeypatch.setattr(rd, "plot_learning_curve", lambda *a, **kw: curves.append(plot(*a, **kw)))
+
     class Stop(Exception):
         pass
 
@@ -334,6 +340,7 @@ def test_recipe_runs_end_to_end_and_resumes_from_its_checkpoint(tmp_path):
     assert set(results["summary"]["best"]["returns"]) == {"train", "moderate"}
     assert {"command", "commit", "platform", "wall_time_s"} <= set(results["metadata"])
     assert os.path.isfile(tmp_path / "run" / "learning_curve.png")
+    assert curves[-1].axes[0].get_xlabel() == "PPO update (100 frames each)"
     assert os.path.isdir(tmp_path / "run" / "logs")
     final = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert final["iteration"] == 3

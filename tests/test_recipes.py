@@ -29,6 +29,19 @@ def eval_means(results):
     return [{r: v["mean"] for r, v in h["eval"].items()} for h in results["iterations"]]
 
 
+def test_learning_curve_says_what_its_points_and_bars_are(tmp_path):
+    from torchrl_cadm.training.run_dir import plot_learning_curve
+
+    history = [{"iteration": i, "eval": {"train": {"mean": -500.0 + 50 * i, "std": 20.0}}} for i in range(3)]
+    fig = plot_learning_curve(history, str(tmp_path / "curve.png"), title="t")
+    (ax,) = fig.axes
+    assert ax.get_xlabel() == "iteration" and ax.get_ylabel() == "evaluation return (mean of corner means)"
+    assert ax.get_legend().get_title().get_text() == "bars: std over the regime's episodes"
+    assert (tmp_path / "curve.png").stat().st_size > 0
+    fig = plot_learning_curve(history, str(tmp_path / "ppo.png"), xlabel="PPO update (100 frames each)")
+    assert fig.axes[0].get_xlabel() == "PPO update (100 frames each)"
+
+
 @pytest.mark.parametrize("method", RECIPES)
 def test_every_recipe_runs_end_to_end(tmp_path, method):
     task = "cartpole" if method in ("pets", "stacked_dm") else "pendulum"

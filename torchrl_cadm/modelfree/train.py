@@ -331,7 +331,8 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         rd.write_json(os.path.join(run_dir, rd.RESULTS_NAME), results())
         if history:
             rd.plot_learning_curve(history, os.path.join(run_dir, rd.CURVE_NAME),
-                                   title=f"{METHOD_LABELS[cfg['method']]} on {task.name} (x{fpb} frames)")
+                                   title=f"{METHOD_LABELS[cfg['method']]} on {task.name}",
+                                   xlabel=f"PPO update ({fpb} frames each)")
 
     collector = None
     try:

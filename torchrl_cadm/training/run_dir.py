@@ -115,13 +115,17 @@ def _json_default(obj):
     return str(obj)
 
 
-def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") -> None:
-    """Plot the mean evaluation return of every regime against iteration (PNG).
+def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "", xlabel: str = "iteration") -> Figure:
+    """Plot the evaluation return of every regime against iteration (PNG); returns the figure.
+
+    A point is the regime's ``mean`` (the mean of its corners' mean returns), its bar the regime's ``std`` (over
+    all the regime's episodes), as :func:`~torchrl_cadm.training.evaluate.summarize` computes them.
 
     Args:
         history: per-iteration records with ``"iteration"`` and ``"eval"``: ``{regime: {"mean", "std"}}``.
         path: output file.
         title: figure title.
+        xlabel: what ``"iteration"`` counts (PPO: updates).
     """
     fig = Figure(figsize=(6, 4))
     ax = fig.subplots()
@@ -131,10 +135,11 @@ def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "") 
                if h.get("eval") and regime in h["eval"]]
         xs, ms, ss = zip(*pts)
         ax.errorbar(xs, ms, yerr=ss, marker="o", capsize=3, label=regime)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("evaluation return")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("evaluation return (mean of corner means)")
     ax.set_title(title)
     if regimes:
-        ax.legend()
+        ax.legend(title="bars: std over the regime's episodes", title_fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+    return fig

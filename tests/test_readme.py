@@ -4,6 +4,8 @@ import json
 import re
 from pathlib import Path
 
+import pytest
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -34,22 +36,30 @@ def _table_rows(text: str, header: str) -> list[list[str]]:
     return rows
 
 
-def test_wall_times_are_those_of_the_committed_runs():
-    text = README.read_text()
+def _rounded(seconds: list[float], unit: str) -> tuple[int, int]:
+    scale = 60 if unit.startswith("min") else 1
+    return round(min(seconds) / scale), round(max(seconds) / scale)
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/recipes.md"])
+def test_wall_times_are_those_of_the_committed_runs(doc):
+    text = (README.parent / doc).read_text()
     checked = 0
-    for recipe, tasks, preset, times in _table_rows(text, "| recipe | task | preset | wall time |"):
+    for recipes, tasks, preset, times in _table_rows(text, "| recipe | task | preset | wall time |"):
         if preset != "cpu":  # the other rows (tiny) have no committed runs
             continue
-        ranges = re.findall(r"(\d+)-(\d+) s", times)
-        names = tasks.split(" / ")
-        assert len(ranges) == len(names), (recipe, tasks, times)
-        for task, quoted in zip(names, ranges):
-            seconds = _wall_times(f"{RUNS.relative_to(README.parent)}/{recipe.strip('`')[:-3]}-{task}-cpu-s*.json")
-            assert (round(min(seconds)), round(max(seconds))) == tuple(map(int, quoted)), (recipe, task)
+        recipes = [r.strip("`")[: -len(".py")] for r in recipes.split(" / ")]
+        tasks = tasks.split(" / ")
+        quoted = re.findall(r"(\d+)(?:-(\d+))? (s|min)\b", times)
+        runs = [(r, t) for r in recipes for t in tasks]
+        assert len(runs) == len(quoted), (recipes, tasks, times)
+        for (recipe, task), (low, high, unit) in zip(runs, quoted):
+            seconds = _wall_times(f"{RUNS.relative_to(README.parent)}/{recipe}-{task}-cpu-s*.json")
+            assert _rounded(seconds, unit) == (int(low), int(high or low)), (recipe, task, times)
             checked += 1
     assert checked >= 14
-    sentences = re.findall(r"(\d+)-(\d+) minutes in the committed runs `([^`]+)`", re.sub(r"\s+", " ", text))
-    assert len(sentences) >= 2, "the README quotes no run time from the committed runs"
-    for low, high, pattern in sentences:
-        seconds = _wall_times(pattern)
-        assert (round(min(seconds) / 60), round(max(seconds) / 60)) == (int(low), int(high)), pattern
+    if doc == "README.md":
+        sentences = re.findall(r"(\d+)-(\d+) minutes in the committed runs `([^`]+)`", re.sub(r"\s+", " ", text))
+        assert len(sentences) >= 2, "the README quotes no run time from the committed runs"
+        for low, high, pattern in sentences:
+            assert _rounded(_wall_times(pattern), "min") == (int(low), int(high)), pattern

@@ -1,6 +1,6 @@
 """Held-out prediction error against the physics: Vanilla DM, Vanilla + CaDM and the oracle, trained to convergence.
 
-The paper's Fig. 4b and its supplement (issue 12, section 1). Per task and seed:
+The paper's Fig. 4b and its supplement. Per task and seed:
 
 1. random-action episodes of the training parameter set (the seed sets the env, the physics draws and the actions);
 2. every method is fit on those same transitions with ``fit_model`` (the same held-out episodes, segment batches and
@@ -67,7 +67,7 @@ keeps its finished seeds.
 Every finished seed is also kept on its own (``prediction_error_runs/<task>-s<seed>.json`` beside ``--out``), and a
 task's entry is rebuilt from all its seed files of the same study config that come from the same commit with a
 clean tree (``seed_runs``; others are listed in ``not_merged``). So the seeds of one task can be spread over
-processes, or sessions, run from git worktrees of one commit.
+processes or machines, run from git worktrees of one commit.
 
 Run (one process per task, or per seed; each merges its own entry; up to about 1 h 15 min per MuJoCo task here)::
 
@@ -374,7 +374,7 @@ def mergeable_seeds(records: list[dict], origin: dict, methods, cfg: dict, own: 
     """The seed records one entry may combine, and the others with the reason.
 
     A record joins when it has the same methods and study config and comes from the same commit with a clean tree
-    as this process (seeds run by other processes or sessions from a worktree of that commit); from a dirty tree
+    as this process (seeds run by other processes or machines from a worktree of that commit); from a dirty tree
     only this process's own seeds join (no two dirty trees are known to hold the same code).
     """
     config = json.loads(json.dumps(cfg))

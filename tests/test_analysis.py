@@ -380,9 +380,10 @@ def _shown_spread_ratio(ax) -> float:
 
 def test_pca_title_gives_each_component_share_of_the_variance(monkeypatch, tmp_path):
     (fig,) = _context_figures(monkeypatch, _flat_contexts(0.055), tmp_path, use_tsne=False)
-    assert fig.axes[0].get_title() == "PCA (PC1 99.7%, PC2 0.3% of the variance): mass"
+    assert fig.get_suptitle() == "contexts\nPCA (PC1 99.7%, PC2 0.3% of the variance)"
+    assert fig.axes[0].get_title() == "PCA: mass"
     (fig,) = _context_figures(monkeypatch, _flat_contexts(0.01), tmp_path, use_tsne=False)
-    assert fig.axes[0].get_title() == "PCA (PC1 100.0%, PC2 <0.1% of the variance): mass"
+    assert fig.get_suptitle() == "contexts\nPCA (PC1 100.0%, PC2 <0.1% of the variance)"
 
 
 def test_pca_panels_keep_the_spread_ratio_and_tsne_panels_fill_the_axes(monkeypatch, tmp_path):

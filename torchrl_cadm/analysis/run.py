@@ -131,7 +131,7 @@ def _embedding_figure(method: str, points, colours, samples: ContextSamples, row
 
 
 def _pca_title(ratios) -> str:
-    """The PCA panels' title: each component's share of the variance ``ratios``, one decimal, ``<0.1%`` below
+    """The PCA figure's subtitle: each component's share of the variance ``ratios``, one decimal, ``<0.1%`` below
     0.001.
 
     Example:
@@ -168,8 +168,9 @@ def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, 
         if len(samples) > scatter_points:  # a seeded subset keeps the figure small; the numbers use every row
             rows = torch.randperm(len(samples), generator=torch.Generator().manual_seed(seed))[:scatter_points]
         path = os.path.join(out_dir, "contexts_pca.png")
-        report["files"].append(_embedding_figure(_pca_title(report["pca_explained_variance_ratio"]), emb[rows],
-                                                 colours, samples, rows, title, path, equal_aspect=True))  # fmt: skip
+        pca_title = f"{title}\n{_pca_title(report['pca_explained_variance_ratio'])}"
+        report["files"].append(_embedding_figure("PCA", emb[rows], colours, samples, rows, pca_title, path,
+                                                 equal_aspect=True))  # fmt: skip
     if use_tsne:
         try:
             points, rows = tsne(samples.context, max_points=tsne_points, seed=seed)

@@ -1,7 +1,10 @@
-"""The README's Python example must run as written."""
+"""The README's Python example runs as written, and the run times it quotes are those of the committed runs."""
 
+import json
 import re
 from pathlib import Path
+
+import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -12,3 +15,51 @@ def test_readme_example_runs(capsys):
     exec(compile(blocks[0], str(README), "exec"), {"__name__": "readme_example"})
     lines = [line for line in capsys.readouterr().out.splitlines() if "held-out loss" in line]
     assert len(lines) == 2 and lines[-1].startswith("400 frames")
+
+
+RUNS = README.parent / "benchmarks" / "results" / "table1_runs"
+
+
+def _wall_times(pattern: str) -> list[float]:
+    paths = sorted(README.parent.glob(pattern))
+    assert paths, f"no committed runs match {pattern}"
+    return [json.loads(p.read_text())["metadata"]["wall_time_s"] for p in paths]
+
+
+def _table_rows(text: str, header: str) -> list[list[str]]:
+    lines = text[text.index(header):].splitlines()[2:]
+    rows = []
+    for line in lines:
+        if not line.startswith("|"):
+            break
+        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+    return rows
+
+
+def _rounded(seconds: list[float], unit: str) -> tuple[int, int]:
+    scale = 60 if unit.startswith("min") else 1
+    return round(min(seconds) / scale), round(max(seconds) / scale)
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/recipes.md"])
+def test_wall_times_are_those_of_the_committed_runs(doc):
+    text = (README.parent / doc).read_text()
+    checked = 0
+    for recipes, tasks, preset, times in _table_rows(text, "| recipe | task | preset | wall time |"):
+        if preset != "cpu":  # the other rows (tiny) have no committed runs
+            continue
+        recipes = [r.strip("`")[: -len(".py")] for r in recipes.split(" / ")]
+        tasks = tasks.split(" / ")
+        quoted = re.findall(r"(\d+)(?:-(\d+))? (s|min)\b", times)
+        runs = [(r, t) for r in recipes for t in tasks]
+        assert len(runs) == len(quoted), (recipes, tasks, times)
+        for (recipe, task), (low, high, unit) in zip(runs, quoted):
+            seconds = _wall_times(f"{RUNS.relative_to(README.parent)}/{recipe}-{task}-cpu-s*.json")
+            assert _rounded(seconds, unit) == (int(low), int(high or low)), (recipe, task, times)
+            checked += 1
+    assert checked >= 14
+    if doc == "README.md":
+        sentences = re.findall(r"(\d+)-(\d+) minutes in the committed runs `([^`]+)`", re.sub(r"\s+", " ", text))
+        assert len(sentences) >= 2, "the README quotes no run time from the committed runs"
+        for low, high, pattern in sentences:
+            assert _rounded(_wall_times(pattern), "min") == (int(low), int(high)), pattern

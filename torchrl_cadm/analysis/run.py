@@ -118,14 +118,30 @@ def _has_contexts(encoder) -> bool:
     return encoder is not None and hasattr(encoder, "encode") and int(getattr(encoder, "context_dim", 0) or 0) > 0
 
 
-def _embedding_figure(method: str, points, colours, samples: ContextSamples, rows, title: str, path: str) -> str:
+def _embedding_figure(method: str, points, colours, samples: ContextSamples, rows, title: str, path: str,
+                      equal_aspect: bool = False) -> str:
     """One panel per parameter: ``points`` (rows ``rows`` of ``samples``) coloured by it; returns ``path``."""
     panels = {f"{method}: {n}": points for n in colours}
     fig = plots.plot_contexts(panels, {f"{method}: {n}": c[rows] for n, c in colours.items()},
                               regime_index=samples.regime_index[rows], regimes=samples.regimes,
-                              color_label={f"{method}: {n}": n for n in colours}, title=title, path=path)  # fmt: skip
+                              color_label={f"{method}: {n}": n for n in colours}, title=title,
+                              equal_aspect=equal_aspect, path=path)  # fmt: skip
     plots.close(fig)
     return path
+
+
+def _pca_title(ratios) -> str:
+    """The PCA figure's subtitle: each component's share of the variance ``ratios``, one decimal, ``<0.1%`` below
+    0.001.
+
+    Example:
+        >>> _pca_title([0.9971, 0.0029])
+        'PCA (PC1 99.7%, PC2 0.3% of the variance)'
+        >>> _pca_title([0.99996, 0.00004])
+        'PCA (PC1 100.0%, PC2 <0.1% of the variance)'
+    """
+    shares = ", ".join(f"PC{i + 1} {'<0.1%' if v < 1e-3 else f'{v:.1%}'}" for i, v in enumerate(ratios))
+    return f"PCA ({shares} of the variance)"
 
 
 def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, use_tsne: bool = True,
@@ -148,12 +164,13 @@ def context_report(samples: ContextSamples, *, out_dir: str | None, title: str, 
     colours = colour_values(samples.physics)
     emb = proj.projection if k == 2 else torch.cat([proj.projection, torch.zeros_like(proj.projection)], 1)
     if out_dir is not None:
-        var = ", ".join(f"{v:.0%}" for v in report["pca_explained_variance_ratio"])
         rows = torch.arange(len(samples))
         if len(samples) > scatter_points:  # a seeded subset keeps the figure small; the numbers use every row
             rows = torch.randperm(len(samples), generator=torch.Generator().manual_seed(seed))[:scatter_points]
-        report["files"].append(_embedding_figure(f"PCA ({var})", emb[rows], colours, samples, rows, title,
-                                                 os.path.join(out_dir, "contexts_pca.png")))  # fmt: skip
+        path = os.path.join(out_dir, "contexts_pca.png")
+        pca_title = f"{title}\n{_pca_title(report['pca_explained_variance_ratio'])}"
+        report["files"].append(_embedding_figure("PCA", emb[rows], colours, samples, rows, pca_title, path,
+                                                 equal_aspect=True))  # fmt: skip
     if use_tsne:
         try:
             points, rows = tsne(samples.context, max_points=tsne_points, seed=seed)
@@ -304,7 +321,7 @@ def analyze_run(run_dir: str, *, regimes: Sequence[str] = ("train", "moderate", 
         out_dir: where to write (default ``<run_dir>/analysis``).
         argv: the command recorded in the metadata.
         device: where the models run.
-        verbose: print what was written (and why context panels were skipped).
+        verbose: print what was written (and why context panels or the t-SNE embedding were skipped).
         **kwargs: the other arguments of :func:`analyze_models`; ``steps`` and ``history_length`` default to the
             run's, ``seed`` to the run's seed + :data:`SEED_OFFSET`.
 
@@ -336,6 +353,8 @@ def analyze_run(run_dir: str, *, regimes: Sequence[str] = ("train", "moderate", 
     if verbose:
         if "skipped" in report["contexts"]:
             print(f"[analysis] {run.cfg['method']}: context panels skipped ({report['contexts']['skipped']})")
+        if isinstance(report["contexts"].get("tsne"), str):
+            print(f"[analysis] t-SNE {report['contexts']['tsne']}")
         print(f"[analysis] wrote {os.path.join(out_dir, ANALYSIS_NAME)} and {len(report['files'])} figures")
     return result
 

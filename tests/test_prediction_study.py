@@ -1,4 +1,4 @@
-"""The prediction-error study (issue 12, section 1): ``fit_model``'s early stopping, the position of a method
+"""The prediction-error study (``benchmarks/prediction_error.py``): ``fit_model``'s early stopping, the position of a method
 between Vanilla DM and the oracle, and ``benchmarks/prediction_error.py --quick`` end to end on Pendulum."""
 
 import json
@@ -120,7 +120,7 @@ def test_quick_study_runs_end_to_end_on_pendulum(tmp_path, monkeypatch):
     pe = _study()
     out = tmp_path / "prediction_error.json"
     out.write_text(json.dumps({"tasks": {"other": {"mean_error": {"vanilla_dm": {"train": 1.0}}}}}))
-    # two processes (or sessions) of one clean commit, one seed each: the second entry holds both seeds
+    # two processes (or machines) of one clean commit, one seed each: the second entry holds both seeds
     monkeypatch.setattr(pe, "provenance", lambda: {"commit": "c" * 40, "git_dirty": False})
     stale = {"task": "pendulum", "seed": 7, "methods": [], "config": {}, "provenance": {"commit": "d" * 40,
                                                                                           "git_dirty": False}}

@@ -1,6 +1,6 @@
 """How data is collected, split and encoded: no length bias, no large held-out share, no padding in the context.
 
-Each test here failed on the code before the fixes of issue 11 (defects 1, 2, 4 and 5).
+Each test here failed on the code before commit ``7c121bb``, which fixed these defects of the data pipeline.
 """
 
 import pytest

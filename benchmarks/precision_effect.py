@@ -37,7 +37,7 @@ from torchrl_cadm.planners.base import ShootingPlannerBase  # noqa: E402
 from torchrl_cadm.precision import PRECISIONS, check_precision  # noqa: E402
 from torchrl_cadm.training.config import episode_length  # noqa: E402
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env  # noqa: E402
-from torchrl_cadm.training.loop import set_episode_length  # noqa: E402
+from torchrl_cadm.training.collection import set_episode_length  # noqa: E402
 from torchrl_cadm.training.run_dir import RESULTS_NAME  # noqa: E402
 
 

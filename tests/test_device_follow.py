@@ -16,7 +16,7 @@ from torch.overrides import TorchFunctionMode
 from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.training import resolve_config
 from torchrl_cadm.training.fit import fit_model
-from torchrl_cadm.training.loop import _append_method_transforms, collect, set_episode_length
+from torchrl_cadm.training.collection import append_transforms, collect, set_episode_length
 from torchrl_cadm.methods import get_method
 
 FACTORIES = {torch.zeros, torch.ones, torch.empty, torch.full, torch.rand, torch.randn, torch.randint, torch.arange,
@@ -53,7 +53,7 @@ def test_planning_and_fitting_create_every_tensor_on_the_models_device(method, t
     task = get_task(task_name)
     parts = spec.build(spec, task, cfg)
     env = make_env(task, "train", num_envs=2, seed=0, history_length=cfg["model"]["history_length"])
-    env = _append_method_transforms(env, parts)
+    env = append_transforms(env, parts.env_transforms)
     set_episode_length(env, 12)
     data, _ = collect(env, None, 2, seed=0, exclude_keys=parts.exclude_keys)
     td = env.reset()

@@ -24,7 +24,8 @@ from torchrl_cadm.modelfree import (
 )
 from torchrl_cadm.modelfree.config import PPO_DEFAULTS, resolve_ppo_config
 from torchrl_cadm.modelfree.build import build_ppo
-from torchrl_cadm.modelfree.ppo import noise_reuse, trainable_parameters, update
+from torchrl_cadm.modelfree.ppo import noise_reuse, update
+from torchrl_cadm.training.harness import parameters
 from torchrl_cadm.modelfree.train import train_ppo
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -90,7 +91,7 @@ def _train_hidden(method: str, frames: int = 12_800, seed: int = 0) -> float:
     cfg["method"] = method
     parts = _parts_for(method, cfg, HIDDEN_TASK)
     env = _hidden_env(16, seed)
-    params = trainable_parameters(parts["actor"], parts["critic"])
+    params = parameters(parts["actor"], parts["critic"], trainable_only=True)
     opt = torch.optim.Adam(params, lr=3e-3)
     fpb = 256
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(fpb), sampler=SamplerWithoutReplacement(), batch_size=64)
@@ -221,7 +222,7 @@ def test_frozen_cadm_encoder_gets_no_gradient():
     before = [p.detach().clone() for p in encoder.parameters()]
     cond = CaDMContextInput(task, encoder)
     actor, critic = make_ppo_modules(task, cond, hidden=(8,))
-    params = trainable_parameters(actor, critic)
+    params = parameters(actor, critic, trainable_only=True)
     assert not {id(p) for p in encoder.parameters()} & {id(p) for p in params}
     td = _history_td(batch=6, k=4)
     with torch.no_grad():
@@ -499,7 +500,7 @@ def test_pc_noise_is_drawn_once_per_episode():
     pc = ProbabilisticContextInput(task, history_length=2, latent_dim=3, hidden=(8,))
     actor, _ = make_ppo_modules(task, pc, hidden=(8,))
     env = make_env(task, num_envs=2, history_length=2).append_transform(pc.make_tensordict_primer())
-    from torchrl_cadm.training.loop import set_episode_length
+    from torchrl_cadm.training.collection import set_episode_length
 
     set_episode_length(env, 4)
     with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
@@ -531,7 +532,7 @@ def test_update_starts_every_batch_at_ratio_one(method):
     with torch.no_grad():  # a head that reacts to its inputs (the 0.01 init hides a moved normalizer)
         for p in parts["actor"].parameters():
             p.mul_(30.0)
-    params = trainable_parameters(parts["actor"], parts["critic"])
+    params = parameters(parts["actor"], parts["critic"], trainable_only=True)
     optimizer = torch.optim.Adam(params, lr=0.0)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(60), sampler=SamplerWithoutReplacement())
     env = make_env(task, "train", num_envs=2, seed=0, history_length=3)

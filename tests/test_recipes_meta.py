@@ -12,7 +12,7 @@ from test_recipes import _fake_run, _load_table1, eval_means, tiny
 from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.methods import get_method
 from torchrl_cadm.training import DEFAULTS, paper_departures, resolve_config, train
-from torchrl_cadm.training.loop import _append_method_transforms, collect
+from torchrl_cadm.training.collection import append_transforms, collect
 
 ROOT = Path(__file__).resolve().parents[1]
 META = ("grbal", "rebal")
@@ -130,7 +130,7 @@ def test_grbal_policy_adapts_from_the_env_history():
 def test_rebal_envs_carry_the_tracker_state_and_the_buffer_does_not_store_it():
     cfg, parts = parts_for("rebal")
     env = make_env("pendulum", num_envs=2, seed=0, history_length=cfg["model"]["history_length"])
-    env = _append_method_transforms(env, parts)
+    env = append_transforms(env, parts.env_transforms)
     td = env.rollout(4, parts.policy)
     h = td["rebal", "h"]
     assert h.shape == (2, 4, cfg["options"]["hidden_size"])

@@ -13,7 +13,7 @@ from torchrl_cadm.data import SegmentIndex
 from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.modules import ContextEncoder, StackedHistoryEncoder
 from torchrl_cadm.training import resolve_config
-from torchrl_cadm.training.loop import collect, episodes_per_env, set_episode_length
+from torchrl_cadm.training.collection import collect, episodes_per_env, set_episode_length
 from torchrl_cadm.methods import get_method
 
 

@@ -1,4 +1,10 @@
-"""One PPO update on a collected batch, and the pieces the PPO loops share (parameters, returns, noise reuse)."""
+"""One PPO update on a collected batch, the pieces the PPO loops share (returns, noise reuse), and the PPO kind
+of run (:data:`PPO`) for the harness.
+
+Example:
+    >>> PPO.identity(PPO.resolve({"method": "ppo_pc", "env": {"task": "pendulum"}}))["method_label"]
+    'PPO + PC'
+"""
 
 from __future__ import annotations
 
@@ -7,16 +13,44 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+from torchrl_cadm.modelfree.config import METHOD_LABELS, ppo_departures, resolve_ppo_config
+from torchrl_cadm.training.harness import RunKind
 
-def trainable_parameters(*modules: torch.nn.Module) -> list[torch.nn.Parameter]:
-    """The distinct parameters with ``requires_grad`` of ``modules`` (a frozen CaDM encoder is left out)."""
-    seen, out = set(), []
-    for module in modules:
-        for p in module.parameters():
-            if p.requires_grad and id(p) not in seen:
-                seen.add(id(p))
-                out.append(p)
-    return out
+
+class PPOKind(RunKind):
+    """The PPO recipe's runs: :func:`~torchrl_cadm.modelfree.config.resolve_ppo_config` configs, named
+    ``<method>-<task>-ppo-s<seed>``."""
+
+    resumable = ("collector.total_frames", "progress", "logger")
+
+    def resolve(self, cfg: Mapping) -> dict:
+        return resolve_ppo_config(cfg)
+
+    def departures(self, cfg: Mapping) -> list[str]:
+        return ppo_departures(cfg)
+
+    def identity(self, cfg: Mapping) -> dict:
+        from torchrl_cadm.envs import get_task
+
+        return {"method": cfg["method"], "method_label": METHOD_LABELS[cfg["method"]],
+                "task": get_task(cfg["env"]["task"]).name, "seed": cfg["seed"], "preset": "ppo"}
+
+    def heading(self, ident: Mapping) -> str:
+        return f"{ident['method']} on {ident['task']}"
+
+    def curve_title(self, cfg: Mapping, ident: Mapping) -> str:
+        return f"{ident['method_label']} on {ident['task']} (x{cfg['collector']['frames_per_batch']} frames)"
+
+    def summary_title(self, results: Mapping) -> str:
+        return (f"{results['method_label']} on {results['task']} ({results['frames']} frames, "
+                f"{results['metadata']['wall_time_s']:.0f} s)")
+
+    def resumed_note(self, iteration: int, extra: Mapping) -> str:
+        return f"resumed after {extra['frames']} frames ({iteration} updates)"
+
+
+#: the PPO recipe's kind of run
+PPO = PPOKind()
 
 
 def noise_reuse(conditioning):

@@ -222,9 +222,10 @@ def train_probe(task, cfg: Mapping, ep: EnvironmentProbeInput, *, frames: int, v
 
     from torchrl_cadm.envs import make_env
     from torchrl_cadm.modelfree.policies import make_critic
-    from torchrl_cadm.modelfree.ppo import trainable_parameters, update
+    from torchrl_cadm.modelfree.ppo import update
     from torchrl_cadm.modules import CaDMWorldModel
-    from torchrl_cadm.training.loop import set_episode_length
+    from torchrl_cadm.training.collection import set_episode_length
+    from torchrl_cadm.training.harness import parameters
 
     k, e, lo = ep.history_length, cfg["env"], cfg["loss"]
     env = make_env(task, "train", num_envs=e["num_envs"], seed=cfg["seed"] + 7919, device=cfg["device"],
@@ -236,7 +237,7 @@ def train_probe(task, cfg: Mapping, ep: EnvironmentProbeInput, *, frames: int, v
              "advantage": GAE(gamma=lo["gamma"], lmbda=lo["lmbda"], value_network=critic),
              "loss": ClipPPOLoss(ep.probe, critic, clip_epsilon=lo["clip_epsilon"], entropy_coeff=lo["entropy_coeff"],
                                  critic_coeff=lo["critic_coeff"], loss_critic_type="l2", normalize_advantage=True)}
-    params = trainable_parameters(ep.probe, critic)
+    params = parameters(ep.probe, critic, trainable_only=True)
     optimizer = torch.optim.Adam(params, lr=float(cfg["optim"]["lr"]), eps=float(cfg["optim"]["eps"]))
     hidden = tuple(cfg["context"]["ep_model_hidden"])
     models = (CaDMWorldModel(task, hidden=hidden), CaDMWorldModel(task, context_dim=ep.extra_dim, hidden=hidden))

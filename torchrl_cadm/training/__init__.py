@@ -17,7 +17,8 @@ from torchrl_cadm.training.config import (
 )
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env, run_episodes
 from torchrl_cadm.training.fit import BATCH_UNITS, FitResult, fit_model
-from torchrl_cadm.training.loop import collect, train
+from torchrl_cadm.training.collection import collect
+from torchrl_cadm.training.loop import train
 from torchrl_cadm.methods import MethodParts, MethodSpec, get_method, method_names, register_method
 from torchrl_cadm.training.report import format_table, summarize_run
 

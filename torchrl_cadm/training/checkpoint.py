@@ -176,29 +176,29 @@ def load_buffer_state(buffer, state: Mapping) -> None:
 
 
 def training_state(*, iteration: int, modules: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
-                   buffer, extra: Mapping | None = None) -> dict:
+                   buffer=None, extra: Mapping | None = None) -> dict:
     """Everything needed to continue a run after ``iteration`` (pass to :func:`save_checkpoint`).
 
     Args:
         iteration: the last completed iteration.
         modules: named models (their normalizers are buffers, hence in their ``state_dict``).
         optimizer: the model optimizer.
-        buffer: the replay buffer.
+        buffer: the replay buffer (``None``: a run without one, as PPO; the state has no ``"buffer"`` entry).
         extra: anything else to keep (results so far, counters).
     """
-    return {
-        "iteration": iteration,
-        "models": {name: m.state_dict() for name, m in modules.items()},
-        "optimizer": optimizer.state_dict(),
-        "buffer": buffer_state(buffer),
-        "rng": rng_state(),
-        "extra": dict(extra or {}),
-    }
+    state = {"iteration": iteration, "models": {name: m.state_dict() for name, m in modules.items()},
+             "optimizer": optimizer.state_dict()}
+    if buffer is not None:
+        state["buffer"] = buffer_state(buffer)
+    state.update(rng=rng_state(), extra=dict(extra or {}))
+    return state
 
 
 def restore_training_state(state: Mapping, *, modules: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
-                           buffer) -> dict:
+                           buffer=None) -> dict:
     """Load what :func:`training_state` saved into fresh modules / optimizer / empty buffer; set the RNGs.
+
+    ``buffer=None``: a run without a replay buffer (its checkpoint's ``"buffer"`` entry, if any, is not read).
 
     Returns:
         ``{"iteration": ..., "extra": ...}``.
@@ -209,6 +209,7 @@ def restore_training_state(state: Mapping, *, modules: Mapping[str, nn.Module], 
     for name, module in modules.items():
         module.load_state_dict(state["models"][name])
     optimizer.load_state_dict(state["optimizer"])
-    load_buffer_state(buffer, state["buffer"])
+    if buffer is not None:
+        load_buffer_state(buffer, state["buffer"])
     set_rng_state(state["rng"])
     return {"iteration": state["iteration"], "extra": state.get("extra", {})}

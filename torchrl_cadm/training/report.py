@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import numpy as np
+
 
 def _selection_score(evaluation: Mapping) -> float:
     if "train" in evaluation:
@@ -54,3 +56,47 @@ def format_table(summary: Mapping, title: str = "") -> str:
         cells = "".join(f"{entry['returns'][r]['mean']:>11.1f} +-{entry['returns'][r]['std']:>6.1f}" for r in regimes)
         lines.append(f"{label:>16}{cells}")
     return "\n".join(lines)
+
+
+def _stats(values) -> dict:
+    v = values.tolist()
+    return {"mean": float(np.mean(v)), "std": float(np.std(v)), "returns": v}
+
+
+def iteration_record(iteration: int, *, random_actions: bool, frames: int, collect_returns, fit,
+                     evaluation: Mapping | None, time_s: Mapping[str, float]) -> dict:
+    """The ``results.json`` record of one model-based iteration.
+
+    Args:
+        iteration: its number.
+        random_actions: whether it collected with random actions.
+        frames: the replay buffer's size after it.
+        collect_returns: the ``[episodes]`` returns of its collected episodes (a tensor).
+        fit: its :class:`~torchrl_cadm.training.fit.FitResult`.
+        evaluation: :func:`~torchrl_cadm.training.evaluate.evaluate`'s result, or ``None``.
+        time_s: seconds per phase.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_cadm.training.fit import FitResult
+        >>> r = iteration_record(0, random_actions=True, frames=20, collect_returns=torch.tensor([1.0, 3.0]),
+        ...                      fit=FitResult(train_loss=[0.5]), evaluation=None, time_s={"fit": 1.0})
+        >>> r["collect_return"]
+        {'mean': 2.0, 'std': 1.0, 'returns': [1.0, 3.0]}
+    """
+    return {"iteration": iteration, "random_actions": random_actions, "frames": frames,
+            "collect_return": _stats(collect_returns), "fit": fit.as_dict(), "eval": evaluation,
+            "time_s": dict(time_s)}
+
+
+def iteration_scalars(record: Mapping, fit) -> dict:
+    """What the logger gets of an :func:`iteration_record`: collection, fit losses, times, evaluation per regime
+    and corner."""
+    scalars = {"train/collect_return": record["collect_return"]["mean"], "train/frames": record["frames"],
+               "fit/train_loss": fit.train_loss[-1] if fit.train_loss else None,
+               "fit/valid_loss": fit.valid_loss[-1] if fit.valid_loss else None,
+               **{f"time/{k}": v for k, v in record["time_s"].items()}}
+    for regime, ev in (record["eval"] or {}).items():
+        scalars[f"eval/{regime}/return"] = ev["mean"]
+        scalars.update({f"eval/{regime}/corner{c}": corner["mean"] for c, corner in enumerate(ev["corners"])})
+    return scalars

@@ -113,9 +113,80 @@ def test_killed_process_resumes_from_last_checkpoint(tmp_path):
 def test_resume_may_extend_iterations_but_not_change_the_method(tmp_path):
     first = train(tiny(tmp_path, "ext", protocol={"iterations": 1}), verbose=False)
     assert len(first["iterations"]) == 1
-    more = train({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2}, "method": "pets",
-                  "progress": False}, verbose=False)
+    with pytest.raises(ValueError, match=r"is a cadm_vanilla run; resume it with recipes/cadm_vanilla\.py"):
+        train({"resume": str(tmp_path / "ext")}, recipe_method="pets", verbose=False)  # recipes/pets.py resume=...
+    with pytest.raises(ValueError, match=r"cannot change method \(the run has 'cadm_vanilla', given 'pets'\)"):
+        train({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2}, "method": "pets"}, verbose=False)
+    more = train({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2}, "progress": False},
+                 recipe_method="cadm_vanilla", verbose=False)
     assert more["method"] == "cadm_vanilla" and len(more["iterations"]) == 2
+
+
+def _saved_run(path, cfg):
+    """A run directory holding only its saved config (what a resume reads first)."""
+    from torchrl_cadm.training import run_dir as rd
+
+    path.mkdir()
+    rd.save_config(str(path), {**cfg, "run_dir": str(path)})
+    return str(path)
+
+
+def test_resume_refuses_an_override_it_cannot_honour(tmp_path):
+    from torchrl_cadm.modelfree.config import resolve_ppo_config
+    from torchrl_cadm.modelfree.train import train_ppo
+
+    run = _saved_run(tmp_path / "mb", resolve_config(tiny(tmp_path)))
+    with pytest.raises(ValueError) as err:
+        train({"resume": run, "seed": 3}, verbose=False)
+    assert str(err.value) == (f"resume={run} cannot change seed (the run has 0, given 3); a resumed run may change "
+                              f"only protocol.iterations, progress, logger")
+    with pytest.raises(ValueError, match=r"cannot change planner.horizon \(the run has 3, given 4\)"):
+        train({"resume": run, "planner": {"horizon": 4}}, verbose=False)
+    with pytest.raises(ValueError, match="cannot change run_dir"):
+        train({"resume": run, "run_dir": str(tmp_path / "elsewhere")}, verbose=False)
+    ppo = _saved_run(tmp_path / "ppo", resolve_ppo_config({"method": "ppo", "env": {"task": "pendulum"}}))
+    with pytest.raises(ValueError, match="may change only collector.total_frames, progress, logger"):
+        train_ppo({"resume": ppo, "env": {"num_envs": 3}}, verbose=False)
+    with pytest.raises(ValueError, match=r"is a ppo run; resume it with recipes/ppo\.py"):
+        train({"resume": ppo}, verbose=False)
+    with pytest.raises(ValueError, match=r"is a cadm_vanilla run; resume it with recipes/cadm_vanilla\.py"):
+        train_ppo({"resume": run}, verbose=False)
+    # what the run has, given again (a requeued command line), is no change: also a value it resolved ("auto")
+    assert resolve_config(tiny(tmp_path))["planner"]["type"] == "rs"
+    out = train({"resume": run, "planner": {"type": "auto"}, "run_dir": run, **{k: tiny(tmp_path)[k] for k in
+                 ("task", "method", "preset", "threads")}, "progress": False,
+                 "protocol": {"iterations": 1}}, verbose=False)
+    assert out["status"] == "complete"
+
+
+def test_resume_keeps_the_first_command_and_appends_each_resume(tmp_path):
+    quick = {"iterations": 1, "eval_episodes_per_corner": 0}
+    first = train(tiny(tmp_path, protocol=quick), argv=["recipes/cadm_vanilla.py", "protocol.iterations=1"],
+                  verbose=False)
+    run = str(tmp_path / "run")
+    assert first["metadata"]["command"] == "python recipes/cadm_vanilla.py protocol.iterations=1"
+    assert "resumes" not in first["metadata"]
+    for n in (2, 3):
+        out = train({"resume": run, "protocol": {"iterations": n}, "progress": False},
+                    argv=["recipes/cadm_vanilla.py", f"resume={run}", f"protocol.iterations={n}"], verbose=False)
+    on_disk = json.loads((tmp_path / "run" / "results.json").read_text())["metadata"]
+    assert on_disk["command"] == out["metadata"]["command"] == first["metadata"]["command"]
+    assert [r["command"] for r in on_disk["resumes"]] == [
+        f"python recipes/cadm_vanilla.py resume={run} protocol.iterations={n}" for n in (2, 3)]
+    assert all({"date", "commit", "git_dirty"} <= set(r) for r in on_disk["resumes"])
+    assert load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["extra"]["command"] == on_disk["command"]
+
+
+def test_cli_resume_refusals_exit_2_with_one_line(tmp_path):
+    run = _saved_run(tmp_path / "cv", resolve_config(tiny(tmp_path)))
+    for argv, message in ((["recipes/cadm_vanilla.py", f"resume={run}", "seed=3"],
+                           "cannot change seed (the run has 0, given 3); a resumed run may change only"),
+                          (["recipes/pets.py", f"resume={run}"],
+                           "is a cadm_vanilla run; resume it with recipes/cadm_vanilla.py")):
+        proc = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        errors = [line for line in proc.stderr.splitlines() if "config error" in line]
+        assert len(errors) == 1 and message in errors[0] and "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize("over, message", [

@@ -61,6 +61,16 @@ def provenance() -> dict:
     return {"commit": _git("rev-parse", "HEAD") or "unknown", "git_dirty": None if status is None else bool(status)}
 
 
+def command_line(argv: Sequence[str]) -> str:
+    """``argv`` as the shell command that reruns it: ``python <argv...>``, each word quoted where needed.
+
+    Example:
+        >>> command_line(["recipes/pets.py", "task=cartpole", "run_dir=my runs/a"])
+        "python recipes/pets.py task=cartpole 'run_dir=my runs/a'"
+    """
+    return "python " + " ".join(shlex.quote(a) for a in argv)
+
+
 def run_metadata(argv: Sequence[str], start_time: float, origin: Mapping | None = None) -> dict:
     """Describe a run: the exact command, git commit (and whether the tree had changes), date, machine, wall time.
 
@@ -84,7 +94,7 @@ def run_metadata(argv: Sequence[str], start_time: float, origin: Mapping | None 
     """
     now = provenance()
     meta = {
-        "command": "python " + " ".join(shlex.quote(a) for a in argv),
+        "command": command_line(argv),
         "commit": now["commit"],
         "git_dirty": now["git_dirty"],
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -29,6 +29,9 @@ class PPOKind(RunKind):
     def departures(self, cfg: Mapping) -> list[str]:
         return ppo_departures(cfg)
 
+    def owns(self, saved: Mapping) -> bool:
+        return "env" in saved
+
     def identity(self, cfg: Mapping) -> dict:
         from torchrl_cadm.envs import get_task
 

@@ -45,7 +45,7 @@ from torchrl_cadm.training.collection import set_episode_length
 from torchrl_cadm.training.harness import Run, parameters
 
 
-def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
+def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None, explicit: set[str] | None = None,
               hooks: Sequence[Callable[[dict], None]] = (), verbose: bool = True) -> dict:
     """Run (or resume) one PPO recipe; the config is validated before any env, model or file is made.
 
@@ -53,6 +53,7 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
         cfg: a PPO config (see :mod:`torchrl_cadm.modelfree.config`); ``resume=<run dir>`` continues that run
             (only ``collector.total_frames``, ``progress`` and ``logger`` may change).
         argv: the command line recorded in ``results.json`` (default ``sys.argv``).
+        explicit: the keys given explicitly (see :meth:`~torchrl_cadm.training.harness.Run.start`).
         hooks: called with each evaluation record after its checkpoint (tests use one to interrupt).
         verbose: print the protocol note and the final table.
 
@@ -66,7 +67,8 @@ def train_ppo(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     from torchrl_cadm.envs import get_task, make_env
     from torchrl_cadm.training.evaluate import evaluate, make_eval_env
 
-    with Run.start(cfg, kind=PPO, argv=argv, hooks=hooks, verbose=verbose, save_config=False) as run:
+    with Run.start(cfg, kind=PPO, argv=argv, explicit=explicit, hooks=hooks, verbose=verbose,
+                   save_config=False) as run:
         cfg = run.cfg
         e, c, ev = cfg["env"], cfg["collector"], cfg["eval"]
         task = get_task(e["task"])

@@ -107,7 +107,7 @@ class JobFailed(RuntimeError):
 
 
 def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[str] | None = None, *,
-               multirun: bool = False) -> dict:
+               multirun: bool = False, explicit: set[str] | None = None) -> dict:
     """Run a training loop on a hydra / OmegaConf / dict config; exit cleanly on errors.
 
     A ``cell`` key is applied first (:func:`apply_cell`), then ``resume=auto`` (:func:`auto_resume`; a run
@@ -120,6 +120,8 @@ def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[
         argv: the command line to record in the run's results (passed to ``train_fn(cfg, argv=argv)``; default:
             the loop's own, ``sys.argv``).
         multirun: a job of a hydra multirun: a bad config raises :class:`JobFailed` instead of exiting.
+        explicit: the dotted keys the command line set (passed to ``train_fn(cfg, explicit=...)``, with the keys
+            of a ``cell`` in place of ``cell``; default: the loop takes every key of ``cfg`` as explicit).
 
     Raises:
         SystemExit: code 2 on a bad config value (message on stderr), 130 after Ctrl-C (in a multirun too: Ctrl-C
@@ -133,13 +135,18 @@ def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[
 
     try:
         if isinstance(cfg, Mapping) and CELL_KEY in cfg:
+            if explicit is not None and isinstance(cfg[CELL_KEY], Mapping):
+                explicit = (set(explicit) - {CELL_KEY}) | {str(k) for k in cfg[CELL_KEY]}
             cfg = apply_cell(cfg)
         cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
         done = auto_resume(cfg)
         if done is not None:
             print(f"[torchrl_cadm] resume=auto: {cfg['run_dir']} is already complete; nothing to do", flush=True)
             return done
-        out = train_fn(cfg) if argv is None else train_fn(cfg, argv=list(argv))
+        kwargs = {} if argv is None else {"argv": list(argv)}
+        if explicit is not None:
+            kwargs["explicit"] = set(explicit)
+        out = train_fn(cfg, **kwargs)
     except ValueError as err:
         print(f"[torchrl_cadm] config error: {err}", file=sys.stderr, flush=True)
         if multirun:
@@ -159,16 +166,34 @@ def hydra_main(config_name: str, script_file: str,
         script_file: the recipe's ``__file__`` (locates ``config/``).
         train_fn: the training loop (see :func:`run_config`; default: the model-based loop).
     """
+    import functools
+
     import hydra
 
+    if train_fn is None:
+        from torchrl_cadm.training.loop import train
+
+        train_fn = functools.partial(train, recipe_method=config_name)
     config_path = os.path.join(os.path.dirname(os.path.abspath(script_file)), "config")
 
     @hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")
     def main(cfg) -> None:
         argv = _job_argv(script_file)
-        run_config(cfg, train_fn, argv=argv, multirun=argv is not None)
+        run_config(cfg, train_fn, argv=argv, multirun=argv is not None, explicit=explicit_overrides())
 
     return main
+
+
+def explicit_overrides() -> set[str] | None:
+    """The keys the command line of the running hydra job sets (``seed=3``, ``+cell={...}``, ``~key``: ``seed``,
+    ``cell``, ``key``); ``None`` outside a hydra job."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if not HydraConfig.initialized():
+        return None
+    overrides = OverridesParser.create().parse_overrides(list(HydraConfig.get().overrides.task))
+    return {o.key_or_group for o in overrides}
 
 
 def _job_argv(script_file: str) -> list[str] | None:

@@ -33,6 +33,8 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import copy
+import datetime
 import os
 import random
 import sys
@@ -42,6 +44,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 import numpy as np
 import torch
 
+from torchrl_cadm.metadata import command_line
 from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
 from torchrl_cadm.training.config import episode_length, paper_departures, resolve_config, structural_departures
@@ -150,6 +153,10 @@ class RunKind:
         """The values of a resolved config that are not the paper's."""
         raise NotImplementedError
 
+    def owns(self, saved: Mapping) -> bool:
+        """Whether a saved config is one of this kind's."""
+        raise NotImplementedError
+
     def identity(self, cfg: Mapping) -> dict:
         """``{"method", "method_label", "task", "seed", "preset"}`` of a resolved config (run-dir name, results)."""
         raise NotImplementedError
@@ -184,6 +191,9 @@ class ModelBasedKind(RunKind):
     def departures(self, cfg: Mapping) -> list[str]:
         return paper_departures(cfg)
 
+    def owns(self, saved: Mapping) -> bool:
+        return "protocol" in saved
+
     def identity(self, cfg: Mapping) -> dict:
         from torchrl_cadm.methods import get_method
 
@@ -212,16 +222,113 @@ def _set(cfg: dict, dotted: str, value) -> None:
     cfg[last] = value
 
 
-def resume_config(cfg: Mapping, kind: RunKind) -> dict:
-    """The saved config of the run ``cfg["resume"]``, with the ``kind.resumable`` values ``cfg`` gives, resolved.
+def _plain(value):
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def explicit_keys(cfg: Mapping, prefix: str = "") -> set[str]:
+    """The dotted keys of the values a (nested) config dict gives: what a Python caller set explicitly.
+
+    Example:
+        >>> sorted(explicit_keys({"resume": "runs/x", "protocol": {"iterations": 5}, "model": {}}))
+        ['model', 'protocol.iterations', 'resume']
+    """
+    keys = set()
+    for key, value in cfg.items():
+        if isinstance(value, Mapping) and value:
+            keys |= explicit_keys(value, f"{prefix}{key}.")
+        else:
+            keys.add(f"{prefix}{key}")
+    return keys
+
+
+def recipe_of(saved: Mapping) -> str:
+    """The recipe script that runs (and resumes) a saved config: ``recipes/ppo.py`` for a PPO config (it has an
+    ``env`` group), else ``recipes/<method>.py``."""
+    return "recipes/ppo.py" if "env" in saved else f"recipes/{saved.get('method')}.py"
+
+
+def check_resume(saved: Mapping, given: Mapping, explicit: set[str], kind: RunKind, *,
+                 recipe_method: str | None = None) -> None:
+    """Refuse a resume that cannot honour what it was given.
+
+    Args:
+        saved: the run directory's saved config.
+        given: the config of the resume (``resume=<run dir>`` and whatever else).
+        explicit: the dotted keys ``given`` sets explicitly (the command line's overrides, or the keys of a Python
+            dict); only these are checked.
+        kind: the kind of run resuming it (its ``resumable`` keys may change).
+        recipe_method: the method of the model-based recipe resuming it (``None``: any of the kind's).
 
     Raises:
-        ValueError: when ``cfg["resume"]`` is not a run directory.
+        ValueError: the run is another recipe's (naming the recipe that resumes it), or an explicit value other
+            than ``resume``, the ``kind.resumable`` keys and ``run_dir`` equal to the run directory differs from
+            the run's (also once resolved against the run's config: ``planner.type=auto`` is the ``rs`` it chose).
+
+    Example:
+        >>> check_resume({"method": "cadm_vanilla", "protocol": {}, "seed": 0}, {"resume": "runs/x", "seed": 3},
+        ...              {"resume", "seed"}, MODEL_BASED)
+        Traceback (most recent call last):
+        ...
+        ValueError: resume=runs/x cannot change seed (the run has 0, given 3); a resumed run may change only protocol.iterations, progress, logger
+    """
+    where = given["resume"]
+    recipe = recipe_of(saved)
+    if not kind.owns(saved) or (recipe_method is not None and saved.get("method") != recipe_method):
+        raise ValueError(f"{where} is a {saved.get('method')} run; resume it with {recipe}")
+    changed = []
+    for key in sorted(explicit):
+        value = _plain(_get(given, key))
+        if key == "resume" or key in kind.resumable or value is None:
+            continue
+        if key == "run_dir":
+            if os.path.abspath(str(value)) != os.path.abspath(str(where)):
+                changed.append((key, where, value))
+            continue
+        before = _plain(_get(saved, key))
+        if value == before or _resolves_to(saved, key, value, kind) == before:
+            continue
+        changed.append((key, before, value))
+    if changed:
+        what = ", ".join(f"{key} (the run has {before!r}, given {value!r})" for key, before, value in changed)
+        raise ValueError(f"resume={where} cannot change {what}; a resumed run may change only "
+                         f"{', '.join(kind.resumable)}")
+
+
+def _resolves_to(saved: Mapping, key: str, value, kind: RunKind):
+    """What ``key`` becomes when the saved config, given ``value`` there, is resolved (``None`` if it cannot be)."""
+    trial = copy.deepcopy(dict(saved))
+    try:
+        _set(trial, key, value)
+        return _plain(_get(kind.resolve({**trial, "resume": None}), key))
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def resume_config(cfg: Mapping, kind: RunKind, *, explicit: set[str] | None = None,
+                  recipe_method: str | None = None) -> dict:
+    """The saved config of the run ``cfg["resume"]``, with the ``kind.resumable`` values ``cfg`` gives, resolved.
+
+    Args:
+        cfg: the config of the resume.
+        kind: the kind of run.
+        explicit: the dotted keys ``cfg`` sets explicitly (default: every key of ``cfg``; see :func:`check_resume`).
+        recipe_method: the method of the recipe resuming it.
+
+    Raises:
+        ValueError: when ``cfg["resume"]`` is not a run directory, or the resume cannot honour ``cfg``
+            (:func:`check_resume`).
     """
     try:
         saved = rd.load_config(str(cfg["resume"]))
     except FileNotFoundError as err:
         raise ValueError(f"resume={cfg['resume']!r} is not a run directory ({err})") from None
+    check_resume(saved, cfg, explicit_keys(cfg) if explicit is None else set(explicit), kind,
+                 recipe_method=recipe_method)
     for key in kind.resumable:
         value = _get(cfg, key)
         if value is not None:
@@ -229,6 +336,10 @@ def resume_config(cfg: Mapping, kind: RunKind) -> dict:
     saved["resume"] = None
     saved["run_dir"] = os.path.abspath(str(cfg["resume"]))
     return kind.resolve(saved)
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 class Run:
@@ -246,6 +357,8 @@ class Run:
         iteration: the last committed iteration (``None`` before the first; restored from the checkpoint).
         logger: the TorchRL logger (``None`` before :meth:`restore` and for ``logger=none``).
         status: ``"running"``, then ``"complete"`` or ``"interrupted"``.
+        command: the command line of the run's first start (``metadata.command``).
+        resumes: ``{"command", "date", "commit", "git_dirty"}`` of each resume (``metadata.resumes``).
     """
 
     def __init__(self, cfg: dict, *, kind: RunKind, run_dir: str, resumed: bool, start_time: float,
@@ -266,9 +379,18 @@ class Run:
         self._phase_times: dict[str, float] = {}
         self._iteration_start = time.time()
         self._final: dict | None = None
+        # the first start's command line, and one entry per resume
+        self.command = command_line(list(argv if argv is not None else sys.argv))
+        self.resumes: list[dict] = []
+        if resumed:
+            earlier = (rd.read_json(os.path.join(run_dir, rd.RESULTS_NAME)) or {}).get("metadata", {})
+            this = {"command": self.command, "date": _now(), **rd.provenance()}
+            self.command = earlier.get("command", self.command)
+            self.resumes = [*earlier.get("resumes", []), this]
 
     @classmethod
-    def start(cls, cfg: Mapping | None = None, *, kind: RunKind = MODEL_BASED, argv: Sequence[str] | None = None,
+    def start(cls, cfg: Mapping | None = None, *, kind: RunKind = MODEL_BASED, recipe_method: str | None = None,
+              argv: Sequence[str] | None = None, explicit: set[str] | None = None,
               hooks: Sequence[Callable[[dict], None]] = (), verbose: bool = True, save_config: bool = True) -> "Run":
         """Resolve (or resume) ``cfg``, make the run directory, save the config, set the threads, seed.
 
@@ -276,18 +398,31 @@ class Run:
 
         Args:
             cfg: the config; ``resume=<run dir>`` continues that run with its saved config (only
-                ``kind.resumable`` keys may change).
+                ``kind.resumable`` keys may change; any other explicit value must be the run's).
             kind: the kind of run.
+            recipe_method: the method of the model-based recipe starting it (a resume of another method's run
+                is refused, naming the recipe that resumes it).
             argv: the command line recorded in ``results.json`` (default ``sys.argv``).
+            explicit: the dotted keys of ``cfg`` that were given explicitly (a command line's overrides; default:
+                every key of ``cfg``).
             hooks: called with each committed record after its checkpoint (tests use one to interrupt).
             verbose: print the protocol note, resume and interrupt notes and the final table.
             save_config: save the config now (``False``: the recipe calls :meth:`save_config` once it has
                 settled the values its build decides, as PPO + CaDM's history length).
+
+        Raises:
+            ValueError: a bad config value, or a resume that cannot honour ``cfg`` (see :func:`check_resume`).
         """
         start_time = time.time()
         cfg = dict(cfg or {})
         resumed = bool(cfg.get("resume"))
-        cfg = resume_config(cfg, kind) if resumed else kind.resolve(cfg)
+        if resumed:
+            cfg = resume_config(cfg, kind, explicit=explicit, recipe_method=recipe_method)
+        else:
+            if recipe_method is not None and cfg.setdefault("method", recipe_method) != recipe_method:
+                raise ValueError(f"method={cfg['method']!r} is not this recipe's ({recipe_method}); run "
+                                 f"{recipe_of(cfg)}")
+            cfg = kind.resolve(cfg)
         run_dir = rd.make_run_dir({**kind.identity(cfg), "run_dir": cfg["run_dir"]}, reuse=resumed)
         run = cls(cfg, kind=kind, run_dir=run_dir, resumed=resumed, start_time=start_time, argv=argv, hooks=hooks,
                   verbose=verbose)
@@ -339,6 +474,7 @@ class Run:
             self.history = list(extra["history"])
             self.elapsed = extra["elapsed_s"]
             self.origin = extra.get("provenance", self.origin)
+            self.command = extra.get("command", self.command)
             if self.verbose:
                 print(f"[torchrl_cadm] {self.kind.resumed_note(self.iteration, extra)}", flush=True)
         self.logger = make_logger(self.cfg, self.run_dir)
@@ -402,7 +538,7 @@ class Run:
         """
         self.iteration = iteration
         kept = {**(extra or {}), "history": self.history, "elapsed_s": self.elapsed + time.time() - self.start_time,
-                "provenance": self.origin}
+                "provenance": self.origin, "command": self.command}
         ckpt.save_checkpoint(self.checkpoint_path, ckpt.training_state(
             iteration=iteration, modules=modules, optimizer=optimizer, buffer=buffer, extra=kept))
         self.write_results(curve=True)
@@ -449,6 +585,9 @@ class Run:
         if self.departures is None:
             self.departures = self.kind.departures(self.cfg)
         meta = rd.run_metadata(list(self.argv if self.argv is not None else sys.argv), self.start_time, self.origin)
+        meta["command"] = self.command
+        if self.resumes:
+            meta["resumes"] = self.resumes
         now = time.time()
         meta["wall_time_s"] = round(self.elapsed + now - self.start_time, 3)
         meta["session_wall_time_s"] = round(now - self.start_time, 3)

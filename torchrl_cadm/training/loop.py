@@ -31,14 +31,17 @@ from torchrl_cadm.training.collection import append_transforms, collect, renumbe
 from torchrl_cadm.training.harness import MODEL_BASED, Run, parameters
 
 
-def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
-          hooks: Sequence[Callable[[dict], None]] = (), verbose: bool = True) -> dict:
+def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None, explicit: set[str] | None = None,
+          recipe_method: str | None = None, hooks: Sequence[Callable[[dict], None]] = (),
+          verbose: bool = True) -> dict:
     """Run (or resume) one recipe: the config is validated before any env, model or file is made.
 
     Args:
         cfg: a recipe config (see :mod:`torchrl_cadm.training.config`); ``resume=<run dir>`` continues that
             run with its saved config (only ``protocol.iterations``, ``progress`` and ``logger`` may change).
         argv: the command line recorded in ``results.json`` (default ``sys.argv``).
+        explicit: the keys given explicitly (see :meth:`~torchrl_cadm.training.harness.Run.start`).
+        recipe_method: the method of the recipe running it (a resume of another method's run is refused).
         hooks: called with each iteration's record after its checkpoint (tests use one to interrupt).
         verbose: print the protocol note and the final table.
 
@@ -52,7 +55,8 @@ def train(cfg: Mapping | None = None, *, argv: Sequence[str] | None = None,
     from torchrl_cadm.training.evaluate import evaluate, make_eval_env
     from torchrl_cadm.training.fit import fit_model
 
-    with Run.start(cfg, kind=MODEL_BASED, argv=argv, hooks=hooks, verbose=verbose) as run:
+    with Run.start(cfg, kind=MODEL_BASED, recipe_method=recipe_method, argv=argv, explicit=explicit, hooks=hooks,
+                   verbose=verbose) as run:
         cfg = run.cfg
         p, m = cfg["protocol"], cfg["model"]
         task = get_task(cfg["task"])

@@ -355,7 +355,7 @@ def test_plots_save_files(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    from torchrl_cadm.training import train
+    from recipe_loader import train
 
     root = tmp_path_factory.mktemp("runs")
     for method in ("cadm_vanilla", "vanilla_dm"):

@@ -19,12 +19,12 @@ import pytest
 
 from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
 from torchrl_cadm.training.cli import apply_cell, run_config
-from torchrl_cadm.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import grid  # noqa: E402
+from recipe_loader import train  # noqa: E402
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
@@ -69,19 +69,19 @@ def test_resume_auto_continues_a_killed_run_in_place_and_skips_a_complete_one(tm
         train(tiny(run), hooks=[kill], verbose=False)
     assert results(run)["status"] == "running" and load_checkpoint(run / CHECKPOINT_NAME)["iteration"] == 0
     # the requeued job: the same command line, resume=auto
-    out = run_config(tiny(run, resume="auto"))
+    out = run_config(tiny(run, resume="auto"), train)
     assert out["status"] == "complete" and [h["iteration"] for h in out["iterations"]] == [0, 1]
     assert "resumed after iteration 0" in capsys.readouterr().out
     assert sorted(os.listdir(tmp_path)) == ["run"]  # continued in place, no run-1
     before = (run / "results.json").read_bytes()
-    again = run_config(tiny(run, resume="auto"))  # a complete run is left alone
+    again = run_config(tiny(run, resume="auto"), train)  # a complete run is left alone
     assert again["status"] == "complete" and (run / "results.json").read_bytes() == before
     assert "already complete" in capsys.readouterr().out
     # resume=auto on a folder that is not a run directory: a config error (exit 2), not a silent run-1
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("x")
     with pytest.raises(SystemExit) as err:
-        run_config(tiny(tmp_path / "other", resume="auto"))
+        run_config(tiny(tmp_path / "other", resume="auto"), train)
     assert err.value.code == 2 and "not a run directory" in capsys.readouterr().err
 
 

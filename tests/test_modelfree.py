@@ -10,6 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
+from recipe_loader import train_ppo
 from torchrl.envs import EnvBase, StepCounter, TransformedEnv
 
 from torchrl_cadm.envs import get_task
@@ -26,7 +27,6 @@ from torchrl_cadm.modelfree.config import PPO_DEFAULTS, resolve_ppo_config
 from torchrl_cadm.modelfree.build import build_ppo
 from torchrl_cadm.modelfree.ppo import noise_reuse, update
 from torchrl_cadm.training.harness import parameters
-from torchrl_cadm.modelfree.train import train_ppo
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -115,7 +115,7 @@ def test_bf16_warns_once_on_cpus_without_native_bf16(monkeypatch):
 def test_precision_effect_evaluates_truncated_episodes_on_request(tmp_path):
     from bench_loader import load_benchmark
 
-    from torchrl_cadm.training import train
+    from recipe_loader import train
 
     run_dir = tmp_path / "run"
     train({"task": "pendulum", "method": "cadm_vanilla", "preset": "tiny", "progress": False, "threads": 1,

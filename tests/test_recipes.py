@@ -1,6 +1,7 @@
 """Recipes end to end on the tiny preset: every method runs, resume continues a killed run exactly, the same
 seed gives the same returns, and bad config values fail before any work."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -10,9 +11,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_loader import load_recipe, train, train_ppo
 
 from torchrl_cadm.methods import method_names
-from torchrl_cadm.training import DEFAULTS, resolve_config, train
+from torchrl_cadm.training import DEFAULTS, resolve_config
 from torchrl_cadm.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,7 +99,7 @@ def test_ctrl_c_saves_and_resume_continues_exactly(tmp_path):
 def test_killed_process_resumes_from_last_checkpoint(tmp_path):
     run = tmp_path / "killed"
     cfg = tiny(tmp_path, "killed")
-    code = ("import os, sys; from torchrl_cadm.training import train; "
+    code = ("import os, sys; sys.path.insert(0, 'tests'); from recipe_loader import train; "
             f"train({cfg!r}, verbose=False, hooks=[lambda r: os._exit(9)])")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
@@ -114,11 +116,12 @@ def test_resume_may_extend_iterations_but_not_change_the_method(tmp_path):
     first = train(tiny(tmp_path, "ext", protocol={"iterations": 1}), verbose=False)
     assert len(first["iterations"]) == 1
     with pytest.raises(ValueError, match=r"is a cadm_vanilla run; resume it with recipes/cadm_vanilla\.py"):
-        train({"resume": str(tmp_path / "ext")}, recipe_method="pets", verbose=False)  # recipes/pets.py resume=...
+        load_recipe("pets").main({"resume": str(tmp_path / "ext")}, verbose=False)  # recipes/pets.py resume=...
     with pytest.raises(ValueError, match=r"cannot change method \(the run has 'cadm_vanilla', given 'pets'\)"):
-        train({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2}, "method": "pets"}, verbose=False)
-    more = train({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2}, "progress": False},
-                 recipe_method="cadm_vanilla", verbose=False)
+        load_recipe("cadm_vanilla").main({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2},
+                                          "method": "pets"}, verbose=False)
+    more = load_recipe("cadm_vanilla").main({"resume": str(tmp_path / "ext"), "protocol": {"iterations": 2},
+                                             "progress": False}, verbose=False)
     assert more["method"] == "cadm_vanilla" and len(more["iterations"]) == 2
 
 
@@ -133,7 +136,6 @@ def _saved_run(path, cfg):
 
 def test_resume_refuses_an_override_it_cannot_honour(tmp_path):
     from torchrl_cadm.modelfree.config import resolve_ppo_config
-    from torchrl_cadm.modelfree.train import train_ppo
 
     run = _saved_run(tmp_path / "mb", resolve_config(tiny(tmp_path)))
     with pytest.raises(ValueError) as err:
@@ -148,7 +150,7 @@ def test_resume_refuses_an_override_it_cannot_honour(tmp_path):
     with pytest.raises(ValueError, match="may change only collector.total_frames, progress, logger"):
         train_ppo({"resume": ppo, "env": {"num_envs": 3}}, verbose=False)
     with pytest.raises(ValueError, match=r"is a ppo run; resume it with recipes/ppo\.py"):
-        train({"resume": ppo}, verbose=False)
+        load_recipe("cadm_vanilla").main({"resume": ppo}, verbose=False)
     with pytest.raises(ValueError, match=r"is a cadm_vanilla run; resume it with recipes/cadm_vanilla\.py"):
         train_ppo({"resume": run}, verbose=False)
     # what the run has, given again (a requeued command line), is no change: also a value it resolved ("auto")
@@ -366,24 +368,69 @@ def test_table1_lists_each_tasks_departures_under_it(tmp_path):
     assert "- Vanilla DM also: protocol.batch_size=64 (paper: 32)." in md[md.index("### pendulum"):]
 
 
-def test_registered_method_plugs_into_the_loop_with_its_options(tmp_path):
+def test_a_new_method_is_a_registered_config_and_a_recipe(tmp_path):
+    """A method of one's own: register its name, label and preset values, copy a recipe and change its build."""
     from torchrl_cadm.methods import context_models, registry
 
-    seen = {}
-
-    def build(spec, task, cfg):
-        seen["options"] = dict(cfg["options"])
-        return context_models.build_context_model(spec, task, cfg)
-
     spec = registry.register_method(registry.MethodSpec(
-        "toy_method", "Toy", build, config_defaults={"tiny": {"options": {"inner_steps": 2, "inner_lr": 0.1}}}))
+        "toy_method", "Toy", context_models.build_context_model, encoder="context", backward=True,
+        config_defaults={"tiny": {"options": {"inner_steps": 2, "inner_lr": 0.1}}}))
+    source = (ROOT / "recipes" / "cadm_vanilla.py").read_text()
+    (tmp_path / "toy_method.py").write_text(source.replace('METHOD = "cadm_vanilla"', 'METHOD = "toy_method"'))
+    spec_file = importlib.util.spec_from_file_location("toy_method", tmp_path / "toy_method.py")
+    toy = importlib.util.module_from_spec(spec_file)
+    spec_file.loader.exec_module(toy)
     try:
-        out = train(tiny(tmp_path, method="toy_method", options={"inner_lr": 0.5}, protocol={"iterations": 1}),
-                    verbose=False)
+        out = toy.main(tiny(tmp_path, method="toy_method", options={"inner_lr": 0.5}, protocol={"iterations": 1}),
+                       verbose=False)
     finally:
         registry._METHODS.pop(spec.name)
-    assert seen["options"] == {"inner_steps": 2, "inner_lr": 0.5}  # preset default, then the user's value
+    assert out["config"]["options"] == {"inner_steps": 2, "inner_lr": 0.5}  # preset default, then the user's value
     assert out["method_label"] == "Toy" and out["status"] == "complete"
+
+
+ALL_MODEL_BASED = (*RECIPES, "grbal", "rebal")
+
+
+def _planner(policy):
+    from tensordict.nn import TensorDictSequential
+
+    return policy[-1] if isinstance(policy, TensorDictSequential) else policy
+
+
+@pytest.mark.parametrize("method", ALL_MODEL_BASED)
+def test_recipe_build_is_the_registered_build(method):
+    """What a recipe composes is what the package rebuilds a run with by its method name (analysis, PPO + CaDM):
+    the same modules, in order, with bit-equal weights for the same seed, the same loss and the same policy."""
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.methods import get_method
+
+    spec = get_method(method)
+    for task, over in (("pendulum", {}), ("cartpole", {"planner": {"type": "cem"}, "task": "pendulum"})):
+        cfg = resolve_config({"task": task, "method": method, "preset": "tiny", **over})
+        built = []
+        for make in (lambda: load_recipe(method).build(get_task(cfg["task"]), cfg),
+                     lambda: spec.build(spec, get_task(cfg["task"]), cfg)):
+            torch.manual_seed(0)
+            built.append((make(), torch.get_rng_state()))
+        (ours, rng_ours), (registered, rng_registered) = built
+        assert torch.equal(rng_ours, rng_registered)  # the same draws, in the same order
+        assert list(ours.modules) == list(registered.modules)
+        for name, module in ours.modules.items():
+            assert type(module) is type(registered.modules[name])
+            a, b = module.state_dict(), registered.modules[name].state_dict()
+            assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a), (method, name)
+        assert ours.world_model is ours.modules["world_model"]
+        for part in ("loss", "world_model", "encoder", "policy"):
+            assert type(getattr(ours, part)) is type(getattr(registered, part)), part
+        assert getattr(ours.loss, "mode", None) == getattr(registered.loss, "mode", None)
+        mine, theirs = _planner(ours.policy), _planner(registered.policy)
+        assert type(mine) is type(theirs)
+        for key in ("planning_horizon", "num_candidates", "num_particles", "ensemble_size", "uses_context"):
+            assert getattr(mine, key) == getattr(theirs, key), key
+        assert mine.env.observation_spec == theirs.env.observation_spec  # a per-member context or not
+        assert set(ours.exclude_keys) == set(registered.exclude_keys)
+        assert (ours.env_transforms is None) == (registered.env_transforms is None)
 
 
 def test_evaluation_resets_the_planner_inside_the_policy():

@@ -7,11 +7,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_loader import train
 from test_recipes import _fake_run, _load_table1, eval_means, tiny
 
 from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.methods import get_method
-from torchrl_cadm.training import DEFAULTS, paper_departures, resolve_config, train
+from torchrl_cadm.training import DEFAULTS, paper_departures, resolve_config
 from torchrl_cadm.training.collection import append_transforms, collect
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,10 +12,10 @@ import sys
 
 import pytest
 import torch
+from recipe_loader import train_ppo
 
 from torchrl_cadm.analysis.__main__ import main as analysis_main
 from torchrl_cadm.envs import get_task
-from torchrl_cadm.modelfree.train import train_ppo
 from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
 from torchrl_cadm.training.cli import run_config

@@ -33,7 +33,7 @@ class MethodParts:
         world_model: the dynamics model the planner drives.
         encoder: a TensorDict module writing ``"context"`` from the history, or ``None``.
         policy: the TensorDict policy for collectors and evaluation (encoder, then planner).
-        env_transforms: ``None`` or a callable returning fresh transforms to append to every env the loop
+        env_transforms: ``None`` or a callable returning fresh transforms to append to every env the recipe
             makes (collection and evaluation), e.g. ReBAL's recurrent-state primer.
         exclude_keys: keys of collected steps the replay buffer does not store (e.g. a recurrent state).
     """

@@ -9,7 +9,7 @@ from torchrl_cadm.modelfree.conditioning import (
     ProbabilisticContextInput,
     StackedHistoryInput,
 )
-from torchrl_cadm.modelfree.build import build_ppo, load_cadm_encoder, make_conditioning
+from torchrl_cadm.modelfree.build import build_ppo, encoder_run, load_cadm_encoder, make_conditioning
 from torchrl_cadm.modelfree.normalization import RewardScaler, RunningNormalizer
 from torchrl_cadm.modelfree.policies import make_actor, make_critic, make_ppo_modules
 
@@ -23,6 +23,7 @@ __all__ = [
     "RunningNormalizer",
     "StackedHistoryInput",
     "build_ppo",
+    "encoder_run",
     "load_cadm_encoder",
     "make_actor",
     "make_conditioning",

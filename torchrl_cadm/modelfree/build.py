@@ -8,6 +8,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping, Sequence
 
@@ -141,3 +142,19 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
     scaler = RewardScaler(cfg["env"]["num_envs"], lo["gamma"], enabled=bool(lo["scale_rewards"]))
     return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss,
             "policy": policy, "probe_log": probe_log, "reward_scaler": scaler}
+
+
+def encoder_run(cfg: Mapping) -> dict | None:
+    """Where PPO + CaDM's frozen encoder comes from: its run directory and that run's commit and tree (so the
+    tables can check that the encoder and the PPO runs come from one version of the code); ``None`` for the other
+    methods."""
+    run_dir = (cfg.get("context") or {}).get("cadm_run_dir") if cfg["method"] == "ppo_cadm" else None
+    if not run_dir:
+        return None
+    path = os.path.join(run_dir, rd.RESULTS_NAME)
+    meta = {}
+    if os.path.isfile(path):
+        with open(path) as f:
+            meta = json.load(f).get("metadata", {})
+    return {"run_dir": os.path.abspath(run_dir), "commit": meta.get("commit", "unknown"),
+            "git_dirty": meta.get("git_dirty"), **({"resumed_at": meta["resumed_at"]} if "resumed_at" in meta else {})}

@@ -1,4 +1,4 @@
-"""Training: model fitting, the iteration loop every recipe shares, evaluation, checkpoints, run directories.
+"""Training: collection, model fitting, evaluation, the run harness of the recipes, checkpoints, run directories.
 
 Example:
     >>> from torchrl_cadm.training import resolve_config
@@ -18,7 +18,6 @@ from torchrl_cadm.training.config import (
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env, run_episodes
 from torchrl_cadm.training.fit import BATCH_UNITS, FitResult, fit_model
 from torchrl_cadm.training.collection import collect
-from torchrl_cadm.training.loop import train
 from torchrl_cadm.methods import MethodParts, MethodSpec, get_method, method_names, register_method
 from torchrl_cadm.training.report import format_table, summarize_run
 
@@ -41,6 +40,5 @@ __all__ = [
     "save_checkpoint",
     "structural_departures",
     "summarize_run",
-    "train",
     "validate_config",
 ]

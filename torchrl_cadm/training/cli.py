@@ -1,11 +1,12 @@
-"""The command-line entry shared by every recipe script (``recipes/<method>.py``): hydra in, :func:`train` out.
+"""The command-line entry shared by every recipe script (``recipes/<method>.py``): hydra in, the recipe's ``main``.
 
-Each recipe is a few lines: ``main = hydra_main("cadm_pets", __file__)``. The config is
-``recipes/config/<method>.yaml`` (which includes ``common.yaml``); every key can be overridden on the
-command line (``task=cartpole seed=3 preset=paper planner.candidates=500``), hydra multirun works
-(``-m seed=0,1,2``), also through hydra's launcher plugins (``-m hydra/launcher=joblib_cpu``; see
-``recipes/config/hydra/launcher/`` and ``docs/scaling.md``). A bad value stops the run before any work with a
-one-line message (exit code 2); Ctrl-C stops it after saving (exit code 130).
+A recipe ends with ``hydra_main("cadm_pets", __file__, main)()``. The config is ``recipes/config/<method>.yaml``
+(which includes ``common.yaml``); every key can be overridden on the command line (``task=cartpole seed=3
+preset=paper planner.candidates=500``), hydra multirun works (``-m seed=0,1,2``), also through hydra's launcher
+plugins (``-m hydra/launcher=joblib_cpu``; see ``recipes/config/hydra/launcher/`` and ``docs/scaling.md``). A bad
+value stops the run before any work with a one-line message (exit code 2); Ctrl-C stops it after saving (exit code
+130). The overrides the command line gives are the run's explicit values: a resume refuses one it cannot honour
+(:func:`~torchrl_cadm.training.harness.check_resume`).
 
 Two additions for sweeps (both applied before the config is validated):
 
@@ -18,8 +19,7 @@ Two additions for sweeps (both applied before the config is validated):
   where it stopped instead of starting over in ``<run_dir>-1``.
 
 Example:
-    >>> main = hydra_main("vanilla_dm", "recipes/vanilla_dm.py")   # doctest: +SKIP
-    >>> main()                                                       # doctest: +SKIP
+    >>> hydra_main("vanilla_dm", "recipes/vanilla_dm.py", main)()   # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -106,22 +106,22 @@ class JobFailed(RuntimeError):
     and its launcher carries on with the other jobs (a ``SystemExit`` in a joblib worker stops them all)."""
 
 
-def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[str] | None = None, *,
+def run_config(cfg, train_fn: Callable[..., dict], argv: Sequence[str] | None = None, *,
                multirun: bool = False, explicit: set[str] | None = None) -> dict:
-    """Run a training loop on a hydra / OmegaConf / dict config; exit cleanly on errors.
+    """Run a recipe's ``main`` on a hydra / OmegaConf / dict config; exit cleanly on errors.
 
     A ``cell`` key is applied first (:func:`apply_cell`), then ``resume=auto`` (:func:`auto_resume`; a run
     already complete is not run again: its saved results are returned).
 
     Args:
         cfg: the config.
-        train_fn: the loop, taking the config as a plain dict and returning a summary with a ``"status"``
-            (default: the model-based :func:`~torchrl_cadm.training.loop.train`).
+        train_fn: the recipe's ``main``, taking the config as a plain dict and returning its results (with a
+            ``"status"``).
         argv: the command line to record in the run's results (passed to ``train_fn(cfg, argv=argv)``; default:
-            the loop's own, ``sys.argv``).
+            the recipe's own, ``sys.argv``).
         multirun: a job of a hydra multirun: a bad config raises :class:`JobFailed` instead of exiting.
         explicit: the dotted keys the command line set (passed to ``train_fn(cfg, explicit=...)``, with the keys
-            of a ``cell`` in place of ``cell``; default: the loop takes every key of ``cfg`` as explicit).
+            of a ``cell`` in place of ``cell``; default: the recipe takes every key of ``cfg`` as explicit).
 
     Raises:
         SystemExit: code 2 on a bad config value (message on stderr), 130 after Ctrl-C (in a multirun too: Ctrl-C
@@ -129,9 +129,6 @@ def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[
         JobFailed: on a bad config value with ``multirun``.
     """
     from omegaconf import DictConfig, OmegaConf
-
-    if train_fn is None:
-        from torchrl_cadm.training.loop import train as train_fn
 
     try:
         if isinstance(cfg, Mapping) and CELL_KEY in cfg:
@@ -157,23 +154,17 @@ def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[
     return out
 
 
-def hydra_main(config_name: str, script_file: str,
-               train_fn: Callable[[dict], dict] | None = None) -> Callable[[], None]:
-    """A ``main()`` for a recipe script reading ``<script dir>/config/<config_name>.yaml`` with hydra.
+def hydra_main(config_name: str, script_file: str, train_fn: Callable[..., dict]) -> Callable[[], None]:
+    """The hydra entry of a recipe script: reads ``<script dir>/config/<config_name>.yaml`` and the command line,
+    then :func:`run_config` with the recipe's ``main``.
 
     Args:
-        config_name: the config (the method's name).
+        config_name: the config (the method's name, ``ppo`` for the PPO recipe).
         script_file: the recipe's ``__file__`` (locates ``config/``).
-        train_fn: the training loop (see :func:`run_config`; default: the model-based loop).
+        train_fn: the recipe's ``main(cfg, *, argv=None, explicit=None)``.
     """
-    import functools
-
     import hydra
 
-    if train_fn is None:
-        from torchrl_cadm.training.loop import train
-
-        train_fn = functools.partial(train, recipe_method=config_name)
     config_path = os.path.join(os.path.dirname(os.path.abspath(script_file)), "config")
 
     @hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")

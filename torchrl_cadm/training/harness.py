@@ -274,7 +274,7 @@ def check_resume(saved: Mapping, given: Mapping, explicit: set[str], kind: RunKi
         ...              {"resume", "seed"}, MODEL_BASED)
         Traceback (most recent call last):
         ...
-        ValueError: resume=runs/x cannot change seed (the run has 0, given 3); a resumed run may change only protocol.iterations, progress, logger
+        ValueError: resume=runs/x cannot change seed (the run has 0, given 3); a resumed run may change only ...
     """
     where = given["resume"]
     recipe = recipe_of(saved)
@@ -419,10 +419,12 @@ class Run:
         if resumed:
             cfg = resume_config(cfg, kind, explicit=explicit, recipe_method=recipe_method)
         else:
-            if recipe_method is not None and cfg.setdefault("method", recipe_method) != recipe_method:
+            if recipe_method is not None:
+                cfg.setdefault("method", recipe_method)
+            cfg = kind.resolve(cfg)
+            if recipe_method is not None and cfg["method"] != recipe_method:
                 raise ValueError(f"method={cfg['method']!r} is not this recipe's ({recipe_method}); run "
                                  f"{recipe_of(cfg)}")
-            cfg = kind.resolve(cfg)
         run_dir = rd.make_run_dir({**kind.identity(cfg), "run_dir": cfg["run_dir"]}, reuse=resumed)
         run = cls(cfg, kind=kind, run_dir=run_dir, resumed=resumed, start_time=start_time, argv=argv, hooks=hooks,
                   verbose=verbose)
@@ -493,8 +495,11 @@ class Run:
             else:
                 self._closing.callback(thing.close)
 
-    def progress_bar(self, total: int, *, initial: int = 0, unit: str = "it") -> Progress:
-        """Start the progress bar (shown when ``cfg["progress"]``), counting ``unit`` up to ``total``."""
+    def progress_bar(self, total: int, *, initial: int | None = None, unit: str = "it") -> Progress:
+        """Start the progress bar (shown when ``cfg["progress"]``), counting ``unit`` up to ``total`` from
+        ``initial`` (default: the iteration :meth:`iterations` starts from)."""
+        if initial is None:
+            initial = 0 if self.iteration is None else self.iteration + 1
         self.progress = Progress(bool(self.cfg["progress"]), total, initial,
                                  f"{self.identity['method']}/{self.identity['task']}", unit)
         return self.progress
@@ -521,6 +526,12 @@ class Run:
             yield
         finally:
             self._phase_times[name] = time.time() - t0
+
+    def eval_due(self, it: int) -> bool:
+        """Whether model-based iteration ``it`` evaluates: ``protocol.eval_episodes_per_corner > 0`` and ``it`` is
+        a multiple of ``protocol.eval_every`` or the last iteration."""
+        p = self.cfg["protocol"]
+        return p["eval_episodes_per_corner"] > 0 and (it % p["eval_every"] == 0 or it == p["iterations"] - 1)
 
     def step_callback(self, label: str, total: int) -> Callable[[int], None] | None:
         """A per-step callback for the progress bar (see :meth:`Progress.step_callback`)."""

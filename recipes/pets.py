@@ -1,12 +1,57 @@
-"""PE-TS: a 5-member probabilistic ensemble with trajectory sampling (Chua et al., 2018), no context.
+"""PE-TS (Chua et al., 2018): a 5-member probabilistic ensemble planned with trajectory sampling, no context.
 
-Run: ``python recipes/pets.py [task=pendulum] [preset=cpu|paper|tiny] [seed=0] [key=value ...]``
-(config: recipes/config/pets.yaml + common.yaml; the loop: torchrl_cadm.training.loop.train).
+    python recipes/pets.py [task=pendulum] [preset=cpu|paper|tiny] [seed=0] [key=value ...]
+
+Composition: the probabilistic ensemble f (``CaDMWorldModel`` with ``model.ensemble_size`` Gaussian members, no
+context), its one-step negative log-likelihood (``CaDMLoss``), the planner over f with ``planner.particles``
+particles spread over the members, the policy: the planner alone; each iteration collects whole episodes with a
+TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate /
+extreme corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run
+directory, resume, logging and checkpoints its ``Run``.
+Values: torchrl_cadm/conf (composed by recipes/config/pets.yaml; checked by ``torchrl_cadm.training.config``).
 """
 
-from torchrl_cadm.training.cli import hydra_main
+import torch
 
-main = hydra_main("pets", __file__)
+from torchrl_cadm.data import make_replay_buffer
+from torchrl_cadm.envs import get_task, make_env
+from torchrl_cadm.methods import MethodParts, build_planner
+from torchrl_cadm.modules import CaDMWorldModel
+from torchrl_cadm.objectives import CaDMLoss
+from torchrl_cadm.training.cli import hydra_main
+from torchrl_cadm.training.harness import MODEL_BASED, Run, parameters
+from torchrl_cadm.training.model_based import iterate
+
+METHOD = "pets"
+
+
+def build(task, cfg) -> MethodParts:
+    """The probabilistic ensemble f, its one-step loss, the policy (trajectory sampling over f's members)."""
+    m, device = cfg["model"], torch.device(cfg["device"])
+    ensemble = CaDMWorldModel(task, context_dim=0, ensemble_size=m["ensemble_size"],
+                              probabilistic=m["probabilistic"], hidden=tuple(m["hidden"]))
+    loss = CaDMLoss(ensemble, beta=float(m["beta"]), mode="one_step")  # Gaussian NLL per member
+    modules = {"world_model": ensemble}  # the checkpoint name
+    for module in (ensemble, loss):
+        module.to(device)
+    planner = build_planner(ensemble, task, cfg["planner"], device=device)
+    return MethodParts(modules=modules, loss=loss, world_model=ensemble, encoder=None, policy=planner)
+
+
+def main(cfg=None, **run_options) -> dict:
+    """Run the recipe, or continue ``resume=<run dir>``; ``run_options``: see :meth:`Run.start`."""
+    with Run.start(cfg, kind=MODEL_BASED, recipe_method=METHOD, **run_options) as run:  # config, run dir, seed
+        cfg, p, m = run.cfg, run.cfg["protocol"], run.cfg["model"]
+        task = get_task(cfg["task"])
+        parts = build(task, cfg)
+        optimizer = torch.optim.Adam(parameters(*parts.modules.values(), parts.loss), lr=float(p["lr"]))
+        buffer = make_replay_buffer(p["iterations"] * p["episodes_per_iteration"] * run.episode_length + 1,
+                                    segment_length=m["future_length"], batch_size=p["batch_size"])
+        train_env = make_env(task, "train", num_envs=p["num_envs"], seed=cfg["seed"], device=cfg["device"],
+                             history_length=m["history_length"])
+        iterate(run, parts, train_env=train_env, buffer=buffer, optimizer=optimizer)  # collect, fit, evaluate
+    return run.results()
+
 
 if __name__ == "__main__":
-    main()
+    hydra_main(METHOD, __file__, main)()  # bad config: exit 2; Ctrl-C: exit 130 after saving

@@ -402,7 +402,7 @@ def test_pca_panels_keep_the_spread_ratio_and_tsne_panels_fill_the_axes(monkeypa
 
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    from torchrl_cadm.training import train
+    from recipe_loader import train
 
     root = tmp_path_factory.mktemp("runs")
     for method in ("cadm_vanilla", "vanilla_dm"):

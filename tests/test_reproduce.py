@@ -11,6 +11,7 @@ import math
 from pathlib import Path
 
 import pytest
+from recipe_loader import train, train_ppo
 
 from torchrl_cadm.metadata import cpu_info
 from torchrl_cadm.training.config import upgrade_config
@@ -69,8 +70,6 @@ def rerun_until(train_fn, run: dict, run_dir: Path, stop) -> dict:
 
 def test_model_based_run_reproduces_its_first_iterations(tmp_path):
     """Vanilla DM on CartPole (cpu preset, seed 0), iterations 0 and 1: collection, fit and evaluation."""
-    from torchrl_cadm.training.loop import train
-
     run = committed_run("table1_runs/vanilla_dm-cartpole-cpu-s0.json")
     out = rerun_until(train, run, tmp_path / "run", lambda record: record["iteration"] >= 1)
     assert_prefix_equal(out["iterations"], run["iterations"], 2)
@@ -79,8 +78,6 @@ def test_model_based_run_reproduces_its_first_iterations(tmp_path):
 def test_ppo_run_reproduces_its_first_updates(tmp_path):
     """Vanilla PPO on Pendulum (1M frames, seed 0), the first 20000 frames: its 10 updates and 3 evaluations. The
     full ``collector.total_frames`` is kept, so the learning-rate and clip annealing is the committed run's."""
-    from torchrl_cadm.modelfree.train import train_ppo
-
     run = committed_run("table2_runs/ppo-pendulum-f1000000-s0.json")
     out = rerun_until(train_ppo, run, tmp_path / "run", lambda record: record["frames"] >= 20_000)
     assert_prefix_equal(out["iterations"], run["iterations"], 3)

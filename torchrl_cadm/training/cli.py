@@ -1,11 +1,12 @@
-"""The command-line entry shared by every recipe script (``recipes/<method>.py``): hydra in, :func:`train` out.
+"""The command-line entry shared by every recipe script (``recipes/<method>.py``): hydra in, the recipe's ``main``.
 
-Each recipe is a few lines: ``main = hydra_main("cadm_pets", __file__)``. The config is
-``recipes/config/<method>.yaml`` (which composes ``torchrl_cadm/conf``); every key can be overridden on the
-command line (``task=cartpole seed=3 preset=paper planner.num_candidates=500``), hydra multirun works
-(``-m seed=0,1,2``), also through hydra's launcher plugins (``-m hydra/launcher=joblib_cpu``; see
-``recipes/config/hydra/launcher/`` and ``docs/scaling.md``). A bad value stops the run before any work with a
-one-line message (exit code 2); Ctrl-C stops it after saving (exit code 130).
+A recipe ends with ``hydra_main("cadm_pets", __file__, main)()``. The config is ``recipes/config/<method>.yaml``
+(which composes ``torchrl_cadm/conf``); every key can be overridden on the command line (``task=cartpole seed=3
+preset=paper planner.num_candidates=500``), hydra multirun works (``-m seed=0,1,2``), also through hydra's launcher
+plugins (``-m hydra/launcher=joblib_cpu``; see ``recipes/config/hydra/launcher/`` and ``docs/scaling.md``). An
+unknown key or a bad value stops the run before any work with a one-line message (exit code 2); Ctrl-C stops it
+after saving (exit code 130). The overrides the command line gives are the run's explicit values: a resume refuses
+one it cannot honour (:func:`~torchrl_cadm.training.harness.check_resume`).
 
 Two additions for sweeps (both applied before the config is validated):
 
@@ -18,8 +19,7 @@ Two additions for sweeps (both applied before the config is validated):
   where it stopped instead of starting over in ``<run_dir>-1``.
 
 Example:
-    >>> main = hydra_main("vanilla_dm", "recipes/vanilla_dm.py")   # doctest: +SKIP
-    >>> main()                                                       # doctest: +SKIP
+    >>> hydra_main("vanilla_dm", "recipes/vanilla_dm.py", main)()   # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -108,20 +108,22 @@ class JobFailed(RuntimeError):
     and its launcher carries on with the other jobs (a ``SystemExit`` in a joblib worker stops them all)."""
 
 
-def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[str] | None = None, *,
-               multirun: bool = False) -> dict:
-    """Run a training loop on a hydra / OmegaConf / dict config; exit cleanly on errors.
+def run_config(cfg, train_fn: Callable[..., dict], argv: Sequence[str] | None = None, *,
+               multirun: bool = False, explicit: set[str] | None = None) -> dict:
+    """Run a recipe's ``main`` on a hydra / OmegaConf / dict config; exit cleanly on errors.
 
     A ``cell`` key is applied first (:func:`apply_cell`), then ``resume=auto`` (:func:`auto_resume`; a run
     already complete is not run again: its saved results are returned).
 
     Args:
         cfg: the config.
-        train_fn: the loop, taking the config as a plain dict and returning a summary with a ``"status"``
-            (default: the model-based :func:`~torchrl_cadm.training.loop.train`).
+        train_fn: the recipe's ``main``, taking the config as a plain dict and returning its results (with a
+            ``"status"``).
         argv: the command line to record in the run's results (passed to ``train_fn(cfg, argv=argv)``; default:
-            the loop's own, ``sys.argv``).
+            the recipe's own, ``sys.argv``).
         multirun: a job of a hydra multirun: a bad config raises :class:`JobFailed` instead of exiting.
+        explicit: the dotted keys the command line set (passed to ``train_fn(cfg, explicit=...)``, with the keys
+            of a ``cell`` in place of ``cell``; default: the recipe takes every key of ``cfg`` as explicit).
 
     Raises:
         SystemExit: code 2 on a bad config value (message on stderr), 130 after Ctrl-C (in a multirun too: Ctrl-C
@@ -130,18 +132,20 @@ def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[
     """
     from omegaconf import DictConfig, OmegaConf
 
-    if train_fn is None:
-        from torchrl_cadm.training.loop import train as train_fn
-
     try:
         if isinstance(cfg, Mapping) and CELL_KEY in cfg:
+            if explicit is not None and isinstance(cfg[CELL_KEY], Mapping):
+                explicit = (set(explicit) - {CELL_KEY}) | {str(k) for k in cfg[CELL_KEY]}
             cfg = apply_cell(cfg)
         cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
         done = auto_resume(cfg)
         if done is not None:
             print(f"[torchrl_cadm] resume=auto: {cfg['run_dir']} is already complete; nothing to do", flush=True)
             return done
-        out = train_fn(cfg) if argv is None else train_fn(cfg, argv=list(argv))
+        kwargs = {} if argv is None else {"argv": list(argv)}
+        if explicit is not None:
+            kwargs["explicit"] = set(explicit)
+        out = train_fn(cfg, **kwargs)
     except ValueError as err:
         print(f"[torchrl_cadm] config error: {err}", file=sys.stderr, flush=True)
         if multirun:
@@ -152,14 +156,14 @@ def run_config(cfg, train_fn: Callable[..., dict] | None = None, argv: Sequence[
     return out
 
 
-def hydra_main(config_name: str, script_file: str,
-               train_fn: Callable[[dict], dict] | None = None) -> Callable[[], None]:
-    """A ``main()`` for a recipe script reading ``<script dir>/config/<config_name>.yaml`` with hydra.
+def hydra_main(config_name: str, script_file: str, train_fn: Callable[..., dict]) -> Callable[[], None]:
+    """The hydra entry of a recipe script: reads ``<script dir>/config/<config_name>.yaml`` and the command line,
+    then :func:`run_config` with the recipe's ``main``.
 
     Args:
-        config_name: the config (the method's name).
+        config_name: the config (the method's name, ``ppo`` for the PPO recipe).
         script_file: the recipe's ``__file__`` (locates ``config/``).
-        train_fn: the training loop (see :func:`run_config`; default: the model-based loop).
+        train_fn: the recipe's ``main(cfg, *, argv=None, explicit=None)``.
     """
     import hydra
 
@@ -168,7 +172,7 @@ def hydra_main(config_name: str, script_file: str,
     @hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")
     def hydra_app(cfg) -> None:
         argv = _job_argv(script_file)
-        run_config(cfg, train_fn, argv=argv, multirun=argv is not None)
+        run_config(cfg, train_fn, argv=argv, multirun=argv is not None, explicit=explicit_overrides())
 
     def main() -> None:
         try:  # before hydra composes: its own message for an unknown key is a traceback with exit code 1
@@ -179,6 +183,18 @@ def hydra_main(config_name: str, script_file: str,
         hydra_app()
 
     return main
+
+
+def explicit_overrides() -> set[str] | None:
+    """The keys the command line of the running hydra job sets (``seed=3``, ``+cell={...}``, ``~key``: ``seed``,
+    ``cell``, ``key``); ``None`` outside a hydra job."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if not HydraConfig.initialized():
+        return None
+    overrides = OverridesParser.create().parse_overrides(list(HydraConfig.get().overrides.task))
+    return {o.key_or_group for o in overrides}
 
 
 def _job_argv(script_file: str) -> list[str] | None:

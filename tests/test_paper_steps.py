@@ -23,10 +23,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_cadm.envs import get_task
+from torchrl_cadm.methods import get_method, method_names
 from torchrl_cadm.training import (
     BATCH_UNITS,
-    get_method,
-    method_names,
     paper_departures,
     resolve_config,
     structural_departures,

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 import torch
 
 from torchrl_cadm.modelfree.config import METHOD_LABELS, ppo_departures, resolve_ppo_config
-from torchrl_cadm.training.harness import RunKind
+from torchrl_cadm.training.run_kind import RunKind
 
 
 class PPOKind(RunKind):

@@ -33,7 +33,6 @@ Example:
 from __future__ import annotations
 
 import contextlib
-import copy
 import datetime
 import os
 import random
@@ -49,6 +48,8 @@ from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
 from torchrl_cadm.training.config import episode_length, paper_departures, resolve_config, structural_departures
 from torchrl_cadm.training.report import format_table, iteration_record, iteration_scalars, summarize_run
+from torchrl_cadm.training.resume import recipe_of, resume_config
+from torchrl_cadm.training.run_kind import RunKind
 
 
 def seed_everything(seed: int) -> None:
@@ -136,53 +137,6 @@ class Progress:
             self.bar.close()
 
 
-class RunKind:
-    """What differs between kinds of run (model-based, PPO): how a config is resolved and described.
-
-    Attributes:
-        resumable: the dotted config keys a resumed run may change (everything else comes from its saved config).
-    """
-
-    resumable: tuple[str, ...] = ()
-
-    def resolve(self, cfg: Mapping) -> dict:
-        """The resolved, validated config."""
-        raise NotImplementedError
-
-    def departures(self, cfg: Mapping) -> list[str]:
-        """The values of a resolved config that are not the paper's."""
-        raise NotImplementedError
-
-    def owns(self, saved: Mapping) -> bool:
-        """Whether a saved config is one of this kind's."""
-        raise NotImplementedError
-
-    def identity(self, cfg: Mapping) -> dict:
-        """``{"method", "method_label", "task", "seed", "preset"}`` of a resolved config (run-dir name, results)."""
-        raise NotImplementedError
-
-    def fixed_fields(self, cfg: Mapping) -> dict:
-        """Entries of ``results.json`` after ``protocol_departures`` that only depend on the config."""
-        return {}
-
-    def heading(self, ident: Mapping) -> str:
-        """How the run is named in the printed protocol note."""
-        return f"{ident['method']} on {ident['task']}, preset={ident['preset']}"
-
-    def curve_title(self, cfg: Mapping, ident: Mapping) -> str:
-        return f"{ident['method_label']} on {ident['task']} (preset={ident['preset']})"
-
-    def curve_xlabel(self, cfg: Mapping) -> str:
-        return "iteration"
-
-    def summary_title(self, results: Mapping) -> str:
-        return (f"{results['method_label']} on {results['task']} (preset={results['preset']}, "
-                f"{len(results['iterations'])} iterations, {results['metadata']['wall_time_s']:.0f} s)")
-
-    def resumed_note(self, iteration: int, extra: Mapping) -> str:
-        return f"resumed after iteration {iteration}"
-
-
 class ModelBasedKind(RunKind):
     """The model-based recipes: :func:`~torchrl_cadm.training.config.resolve_config` configs."""
 
@@ -209,136 +163,6 @@ class ModelBasedKind(RunKind):
 
 #: the model-based recipes' kind of run
 MODEL_BASED = ModelBasedKind()
-
-
-def _get(cfg: Mapping, dotted: str):
-    value = cfg
-    for key in dotted.split("."):
-        value = value.get(key) if isinstance(value, Mapping) else None
-    return value
-
-
-def _set(cfg: dict, dotted: str, value) -> None:
-    *groups, last = dotted.split(".")
-    for key in groups:
-        cfg = cfg[key]
-    cfg[last] = value
-
-
-def _plain(value):
-    if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
-def explicit_keys(cfg: Mapping, prefix: str = "") -> set[str]:
-    """The dotted keys of the values a (nested) config dict gives: what a Python caller set explicitly.
-
-    Example:
-        >>> sorted(explicit_keys({"resume": "runs/x", "protocol": {"iterations": 5}, "model": {}}))
-        ['model', 'protocol.iterations', 'resume']
-    """
-    keys = set()
-    for key, value in cfg.items():
-        if isinstance(value, Mapping) and value:
-            keys |= explicit_keys(value, f"{prefix}{key}.")
-        else:
-            keys.add(f"{prefix}{key}")
-    return keys
-
-
-def recipe_of(saved: Mapping) -> str:
-    """The recipe script that runs (and resumes) a saved config: ``recipes/ppo.py`` for a PPO config (it has an
-    ``env`` group), else ``recipes/<method>.py``."""
-    return "recipes/ppo.py" if "env" in saved else f"recipes/{saved.get('method')}.py"
-
-
-def check_resume(saved: Mapping, given: Mapping, explicit: set[str], kind: RunKind, *,
-                 recipe_method: str | None = None) -> None:
-    """Refuse a resume that cannot honour what it was given.
-
-    Args:
-        saved: the run directory's saved config.
-        given: the config of the resume (``resume=<run dir>`` and whatever else).
-        explicit: the dotted keys ``given`` sets explicitly (the command line's overrides, or the keys of a Python
-            dict); only these are checked.
-        kind: the kind of run resuming it (its ``resumable`` keys may change).
-        recipe_method: the method of the model-based recipe resuming it (``None``: any of the kind's).
-
-    Raises:
-        ValueError: the run is another recipe's (naming the recipe that resumes it), or an explicit value other
-            than ``resume``, the ``kind.resumable`` keys and ``run_dir`` equal to the run directory differs from
-            the run's (also once resolved against the run's config: ``planner.type=auto`` is the ``rs`` it chose).
-
-    Example:
-        >>> check_resume({"method": "cadm_vanilla", "protocol": {}, "seed": 0}, {"resume": "runs/x", "seed": 3},
-        ...              {"resume", "seed"}, MODEL_BASED)
-        Traceback (most recent call last):
-        ...
-        ValueError: resume=runs/x cannot change seed (the run has 0, given 3); a resumed run may change only ...
-    """
-    where = given["resume"]
-    recipe = recipe_of(saved)
-    if not kind.owns(saved) or (recipe_method is not None and saved.get("method") != recipe_method):
-        raise ValueError(f"{where} is a {saved.get('method')} run; resume it with {recipe}")
-    changed = []
-    for key in sorted(explicit):
-        value = _plain(_get(given, key))
-        if key == "resume" or key in kind.resumable or value is None:
-            continue
-        if key == "run_dir":
-            if os.path.abspath(str(value)) != os.path.abspath(str(where)):
-                changed.append((key, where, value))
-            continue
-        before = _plain(_get(saved, key))
-        if value == before or _resolves_to(saved, key, value, kind) == before:
-            continue
-        changed.append((key, before, value))
-    if changed:
-        what = ", ".join(f"{key} (the run has {before!r}, given {value!r})" for key, before, value in changed)
-        raise ValueError(f"resume={where} cannot change {what}; a resumed run may change only "
-                         f"{', '.join(kind.resumable)}")
-
-
-def _resolves_to(saved: Mapping, key: str, value, kind: RunKind):
-    """What ``key`` becomes when the saved config, given ``value`` there, is resolved (``None`` if it cannot be)."""
-    trial = copy.deepcopy(dict(saved))
-    try:
-        _set(trial, key, value)
-        return _plain(_get(kind.resolve({**trial, "resume": None}), key))
-    except (ValueError, KeyError, TypeError):
-        return None
-
-
-def resume_config(cfg: Mapping, kind: RunKind, *, explicit: set[str] | None = None,
-                  recipe_method: str | None = None) -> dict:
-    """The saved config of the run ``cfg["resume"]``, with the ``kind.resumable`` values ``cfg`` gives, resolved.
-
-    Args:
-        cfg: the config of the resume.
-        kind: the kind of run.
-        explicit: the dotted keys ``cfg`` sets explicitly (default: every key of ``cfg``; see :func:`check_resume`).
-        recipe_method: the method of the recipe resuming it.
-
-    Raises:
-        ValueError: when ``cfg["resume"]`` is not a run directory, or the resume cannot honour ``cfg``
-            (:func:`check_resume`).
-    """
-    try:
-        saved = rd.load_config(str(cfg["resume"]))
-    except FileNotFoundError as err:
-        raise ValueError(f"resume={cfg['resume']!r} is not a run directory ({err})") from None
-    check_resume(saved, cfg, explicit_keys(cfg) if explicit is None else set(explicit), kind,
-                 recipe_method=recipe_method)
-    for key in kind.resumable:
-        value = _get(cfg, key)
-        if value is not None:
-            _set(saved, key, value)
-    saved["resume"] = None
-    saved["run_dir"] = os.path.abspath(str(cfg["resume"]))
-    return kind.resolve(saved)
 
 
 def _now() -> str:
@@ -373,7 +197,7 @@ class Run:
         self.iteration: int | None = None
         self.logger = None
         self.status = "running"
-        self.elapsed = 0.0  # wall time of the earlier sessions of a resumed run
+        self.elapsed = 0.0  # wall time of the earlier starts of a resumed run
         self.origin = rd.provenance()  # the commit and tree the run starts from (kept across resumes)
         self.departures: list[str] | None = None
         self.progress = Progress(False, 0, 0, "")
@@ -414,7 +238,7 @@ class Run:
                 settled the values its build decides, as PPO + CaDM's history length).
 
         Raises:
-            ValueError: a bad config value, or a resume that cannot honour ``cfg`` (see :func:`check_resume`).
+            ValueError: a bad config value, or a resume that cannot honour ``cfg`` (see :func:`~torchrl_cadm.training.resume.check_resume`).
         """
         start_time = time.time()
         cfg = dict(cfg or {})

@@ -12,7 +12,8 @@ learning rate, the clip range and the value clip decay linearly to 0 over the ru
 ``update`` scales the rewards, writes the advantages and runs ``epochs`` x ``minibatches`` PPO steps drawn without
 replacement from a ``TensorDictReplayBuffer``; every ``eval.every_frames`` frames (and at the end) the deterministic
 policy is evaluated on the train / moderate / extreme corners. The run directory, resume, logging and checkpoints
-are the package's ``Run``. Values: recipes/config/ppo.yaml (checked by ``torchrl_cadm.modelfree.config``).
+are the package's ``Run``. Values: torchrl_cadm/conf/model_free/model_free.yaml (composed by recipes/config/ppo.yaml; checked by
+``torchrl_cadm.modelfree.config``).
 """
 
 import time

@@ -116,3 +116,23 @@ def test_restore_rejects_missing_models_and_full_buffers(tmp_path):
                                buffer=make_replay_buffer(10))
     with pytest.raises(ValueError, match="needs an empty buffer"):
         restore_training_state(state, modules={"net": net}, optimizer=opt, buffer=rb)
+
+
+def test_atomic_writes_give_the_files_the_permissions_of_a_plain_open(tmp_path):
+    """A run directory moves between people: its checkpoint and JSON files are as readable as any file written there
+    (``tempfile.mkstemp`` alone would make them owner-only)."""
+    import os
+
+    from torchrl_cadm.training.checkpoint import save_checkpoint
+    from torchrl_cadm.training.run_dir import write_json
+
+    umask = os.umask(0o022)
+    try:
+        save_checkpoint(tmp_path / "c.pt", {"x": torch.zeros(1)})
+        write_json(str(tmp_path / "r.json"), {"a": 1})
+        with open(tmp_path / "plain", "w"):
+            pass
+    finally:
+        os.umask(umask)
+    modes = {name: (tmp_path / name).stat().st_mode & 0o777 for name in ("c.pt", "r.json", "plain")}
+    assert modes == {"c.pt": 0o644, "r.json": 0o644, "plain": 0o644}

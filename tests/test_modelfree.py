@@ -147,10 +147,11 @@ def test_recipe_config_composes_the_package_defaults_with_overrides():
     from omegaconf import OmegaConf
 
     with initialize_config_dir(config_dir=os.path.join(ROOT, "recipes", "config"), version_base="1.3"):
-        cfg = OmegaConf.to_container(compose(config_name="ppo", overrides=["optim.lr=0.01", "env.task=cartpole"]))
+        cfg = OmegaConf.to_container(compose(config_name="ppo", overrides=["optim.lr=0.01", "env.task=cartpole",
+                                                                         "method=stacked_ppo"]))
     cfg.pop("hydra", None)
     expected = ppo_defaults()
-    expected["optim"]["lr"], expected["env"]["task"] = 0.01, "cartpole"
+    expected["optim"]["lr"], expected["env"]["task"], expected["method"] = 0.01, "cartpole", "stacked_ppo"
     assert cfg == expected
     assert resolve_ppo_config(cfg)["optim"]["lr"] == 0.01
 

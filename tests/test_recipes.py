@@ -148,6 +148,22 @@ def _saved_run(path, cfg):
     return str(path)
 
 
+def test_resume_from_the_command_line_keeps_what_it_was_not_given(tmp_path):
+    """Hydra hands a recipe every key, at its defaults: a plain ``resume=<dir>`` must not apply those defaults to the
+    resumable keys (it would end a killed 3-iteration run at the preset's 2, and switch its logger and bar on)."""
+    def stop(record):
+        raise KeyboardInterrupt
+
+    first = train(tiny(tmp_path, protocol={"iterations": 3}, logger="none"), hooks=[stop], verbose=False)
+    assert first["status"] == "interrupted" and len(first["iterations"]) == 1
+    composed = {**resolve_config({"method": "cadm_vanilla", "preset": "tiny"}), "resume": str(tmp_path / "run")}
+    out = train(composed, explicit={"resume"}, verbose=False)
+    assert out["status"] == "complete" and len(out["iterations"]) == 3
+    assert (out["config"]["protocol"]["iterations"], out["config"]["logger"], out["config"]["progress"]) == (3, "none",
+                                                                                                          False)
+    assert not (tmp_path / "run" / "logs").exists()
+
+
 def test_resume_refuses_an_override_it_cannot_honour(tmp_path):
     from torchrl_cadm.modelfree.config import resolve_ppo_config
 
@@ -303,12 +319,27 @@ def test_hydra_configs_match_the_schema_and_compose():
     ("pets", ["preset=fast"], "unknown preset 'fast'; valid presets: paper, cpu, tiny"),
     ("pets", ["method=cadm_vanilla"], "recipes/pets.py runs method 'pets'"),
     ("ppo", ["optim.lrr=1"], "unknown config key 'optim.lrr'; valid keys in optim: anneal,"),
+    ("ppo", ["method=nope"], "unknown method 'nope'; valid methods: ppo, stacked_ppo, ppo_cadm, ppo_pc, ppo_ep"),
+    ("pets", ["seed=[1"], "cannot parse the command line"),
+    ("pets", ["planner.candidates=5"], "config key 'planner.candidates' is now 'planner.num_candidates'"),
+    ("grbal", ["options.inner_lrr=1"], "unknown option options.inner_lrr for method 'grbal'; valid options: activation,"),
+    ("pets", ["options.foo=1"], "unknown option options.foo for method 'pets'; valid options: none"),
 ])
 def test_cli_names_the_valid_keys_of_an_unknown_one(recipe, args, message):
     proc = subprocess.run([sys.executable, f"recipes/{recipe}.py", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert f"config error: {message}" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("task, hidden", [("ant", [200, 200, 200, 200]), ("pendulum", [64, 64, 64])])
+def test_cli_prints_the_resolved_config(task, hidden):
+    from omegaconf import OmegaConf
+
+    proc = subprocess.run([sys.executable, "recipes/cadm_pets.py", "--cfg", "job", "--resolve", f"task={task}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert OmegaConf.to_container(OmegaConf.create(proc.stdout))["model"]["hidden"] == hidden
 
 
 def test_presets_are_the_preset_files():

@@ -1,4 +1,4 @@
-# PPO recipe (recipes/ppo.py): every value is in torchrl_cadm/conf/model_free.yaml.
+# PPO recipe (recipes/ppo.py): every value is in torchrl_cadm/conf/model_free/model_free.yaml.
 defaults:
   - model_free
   - override hydra/job_logging: disabled
@@ -7,7 +7,7 @@ defaults:
 
 hydra:
   searchpath:
-    - pkg://torchrl_cadm.conf
+    - pkg://torchrl_cadm.conf.model_free
   run:
     dir: .
   sweep:

@@ -31,7 +31,7 @@ def load(name: str) -> DictConfig | None:
     """``torchrl_cadm/conf/<name>`` without its hydra ``defaults`` list (a copy), or ``None`` when there is none.
 
     Example:
-        >>> load("model_free.yaml").optim.lr
+        >>> load("model_free/model_free.yaml").optim.lr
         0.0005
     """
     conf = _load(name)

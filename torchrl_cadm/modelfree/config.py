@@ -1,7 +1,7 @@
 """The PPO recipe's configuration: schema and defaults, the paper's values, and validation before any work.
 
 A config is a nested dict (what hydra gives after ``OmegaConf.to_container``; every key and its default is in
-``torchrl_cadm/conf/model_free.yaml``) with top-level ``method, seed, device, resume, run_dir, logger, progress, threads`` (the
+``torchrl_cadm/conf/model_free/model_free.yaml``) with top-level ``method, seed, device, resume, run_dir, logger, progress, threads`` (the
 model-based recipes' names) and the groups ``env``, ``collector``, ``optim``, ``loss``, ``networks``,
 ``context`` and ``eval`` (TorchRL sota-implementations style). The defaults are the paper's except
 ``collector.total_frames`` (200k, a laptop budget; the paper trains 5M frames, 0.5M on CartPole) and
@@ -48,8 +48,8 @@ def paper_total_frames(task: str) -> int:
 
 
 def ppo_defaults() -> dict:
-    """Every key of a PPO config with its default (``torchrl_cadm/conf/model_free.yaml``)."""
-    return OmegaConf.to_container(conf.load("model_free.yaml"))
+    """Every key of a PPO config with its default (``torchrl_cadm/conf/model_free/model_free.yaml``)."""
+    return OmegaConf.to_container(conf.load("model_free/model_free.yaml"))
 
 
 def _merge(base: dict, update: Mapping) -> dict:

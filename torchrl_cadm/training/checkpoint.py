@@ -24,7 +24,6 @@ from __future__ import annotations
 import os
 import pickle
 import random
-import tempfile
 from collections import OrderedDict
 from collections.abc import Mapping
 
@@ -32,6 +31,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import nn
+
+from torchrl_cadm.training.run_dir import temp_file
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -82,7 +83,7 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping) -> None:
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
+    fd, tmp = temp_file(directory, suffix=".pt")
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(state, f)

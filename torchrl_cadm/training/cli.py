@@ -6,7 +6,7 @@ preset=paper planner.num_candidates=500``), hydra multirun works (``-m seed=0,1,
 plugins (``-m hydra/launcher=joblib_cpu``; see ``recipes/config/hydra/launcher/`` and ``docs/scaling.md``). An
 unknown key or a bad value stops the run before any work with a one-line message (exit code 2); Ctrl-C stops it
 after saving (exit code 130). The overrides the command line gives are the run's explicit values: a resume refuses
-one it cannot honour (:func:`~torchrl_cadm.training.harness.check_resume`).
+one it cannot honour (:func:`~torchrl_cadm.training.resume.check_resume`).
 
 Two additions for sweeps (both applied before the config is validated):
 

@@ -1,8 +1,8 @@
 """The recipe configuration: its schema, the presets, and validation that fails before any work.
 
 A recipe config is a nested dict (what hydra gives after ``OmegaConf.to_container``) with top-level keys
-``task``, ``method``, ``seed``, ``device``, ``preset``, ``resume``, ``run_dir``, ``logger``, ``progress`` and
-the groups ``protocol``, ``model``, ``planner`` and ``options``. Every value lives in the YAML of
+``task``, ``method``, ``seed``, ``device``, ``preset``, ``resume``, ``run_dir``, ``logger``, ``progress``,
+``threads`` and the groups ``protocol``, ``model``, ``planner`` and ``options``. Every value lives in the YAML of
 ``torchrl_cadm/conf`` (``model_based.yaml``, then ``preset/``, ``method/`` and ``method_preset/``, the same files the
 recipes' hydra configs compose); :func:`resolve_config` merges those layers, then what the user set (a ``None``
 inside a group means "the preset's value"), and :func:`validate_config` checks every value, raising a
@@ -32,7 +32,7 @@ import os
 from collections.abc import Mapping
 
 import torch
-from omegaconf import OmegaConf
+from omegaconf import ListConfig, OmegaConf
 
 from torchrl_cadm import conf
 from torchrl_cadm.methods import get_method
@@ -47,7 +47,8 @@ GROUPS = ("protocol", "model", "planner", "options")
 
 def _per_task(classic, other, *, _root_):
     """``${cadm.per_task:A,B}``: ``A`` on the classic tasks (:data:`CLASSIC_TASKS`), ``B`` on the others."""
-    return classic if _root_.task in CLASSIC_TASKS else other
+    value = classic if _root_.task in CLASSIC_TASKS else other
+    return OmegaConf.create(list(value)) if isinstance(value, (list, ListConfig)) else value  # a list is a node
 
 
 OmegaConf.register_new_resolver("cadm.per_task", _per_task, replace=True)
@@ -67,6 +68,8 @@ def check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
     """Raise a :class:`ValueError` naming the valid keys when ``cfg`` holds a key ``schema`` has not (an empty group
     of ``schema`` is free-form)."""
     for key, value in cfg.items():
+        if where + str(key) in RENAMED_KEYS:
+            raise ValueError(f"config key {where + key!r} is now {RENAMED_KEYS[where + key]!r}")
         if key not in schema:
             valid = ", ".join(sorted(schema))
             raise ValueError(f"unknown config key {where + str(key)!r}; valid keys{' in ' + where[:-1] if where else ''}: "
@@ -79,6 +82,15 @@ def check_keys(cfg: Mapping, schema: Mapping, where: str = "") -> None:
             if not isinstance(value, Mapping):
                 raise ValueError(f"config key {where + key!r} must be a group with keys {', '.join(schema[key])}")
             check_keys(value, schema[key], where + key + ".")
+
+
+def check_options(method: str, given: Mapping, declared: Mapping) -> None:
+    """Raise a :class:`ValueError` naming the method's options when ``given`` holds one it does not declare (its
+    ``options`` in ``conf/method/<method>.yaml`` or ``MethodSpec.config_defaults``)."""
+    for name in given:
+        if name not in declared:
+            raise ValueError(f"unknown option options.{name} for method {method!r}; valid options: "
+                             f"{', '.join(sorted(declared)) or 'none'}")
 
 
 def preset_values(preset: str, task: str, method: str) -> dict:
@@ -131,6 +143,7 @@ def resolve_config(cfg: Mapping | None = None) -> dict:
             raise ValueError(f"unknown {key} {top[key]!r}; valid {key}s: {', '.join(choices)}")
     _check_task_and_method(top["task"], top["method"])
     resolved = {**preset_values(top["preset"], top["task"], top["method"]), **copy.deepcopy(top)}
+    check_options(top["method"], cfg.get("options") or {}, resolved["options"])
     for group in GROUPS:
         resolved[group].update({k: copy.deepcopy(v) for k, v in (cfg.get(group) or {}).items() if v is not None})
     if resolved["planner"]["type"] == "auto":

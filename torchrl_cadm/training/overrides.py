@@ -15,7 +15,9 @@ from collections.abc import Sequence
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import OverrideType
+from hydra.errors import OverrideParseException
 
+from torchrl_cadm import conf
 from torchrl_cadm.modelfree import config as ppo_config
 from torchrl_cadm.training import config as mb_config
 
@@ -39,7 +41,11 @@ def check_overrides(config_name: str, args: Sequence[str]) -> None:
     """
     candidates = [a for a in args if "=" in a and not a.startswith("-")]
     given: dict = {}
-    for override in OverridesParser.create().parse_overrides(candidates):
+    try:
+        overrides = OverridesParser.create().parse_overrides(candidates)
+    except OverrideParseException as err:
+        raise ValueError(f"cannot parse the command line: {str(err).splitlines()[0]}") from None
+    for override in overrides:
         key = override.key_or_group
         if override.type != OverrideType.CHANGE or key.split(".")[0].split("/")[0] == "hydra":
             continue
@@ -52,6 +58,9 @@ def check_overrides(config_name: str, args: Sequence[str]) -> None:
                 for preset in value if isinstance(value, list) else [value]:
                     if preset not in mb_config.PRESETS:
                         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(mb_config.PRESETS)}")
+            if key.startswith("options."):
+                declared = (conf.load(f"method/{config_name}.yaml") or {}).get("options") or {}
+                mb_config.check_options(config_name, {key.split(".")[1]: None}, declared)
         node = given
         *groups, leaf = key.split(".")
         for group in groups:

@@ -138,12 +138,12 @@ def resume_config(cfg: Mapping, kind: RunKind, *, explicit: set[str] | None = No
     try:
         saved = rd.load_config(str(cfg["resume"]))
     except FileNotFoundError as err:
-        raise ValueError(f"resume={cfg['resume']!r} is not a run directory ({err})") from None
-    check_resume(saved, cfg, explicit_keys(cfg) if explicit is None else set(explicit), kind,
-                 recipe_method=recipe_method)
-    for key in kind.resumable:
+        raise ValueError(f"resume={cfg['resume']!r}: {err}") from None
+    explicit = explicit_keys(cfg) if explicit is None else set(explicit)
+    check_resume(saved, cfg, explicit, kind, recipe_method=recipe_method)
+    for key in kind.resumable:  # only what was given: a command line's config holds every key, at its defaults
         value = _get(cfg, key)
-        if value is not None:
+        if value is not None and any(key == k or key.startswith(k + ".") for k in explicit):
             _set(saved, key, value)
     saved["resume"] = None
     saved["run_dir"] = os.path.abspath(str(cfg["resume"]))

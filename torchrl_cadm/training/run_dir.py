@@ -29,6 +29,7 @@ import torch
 # matplotlib's import surfaces as a RuntimeError instead of the exit the launcher requeues; the object API leaves the
 # user's pyplot backend alone
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from torchrl_cadm.metadata import provenance, run_metadata  # noqa: F401  (re-exported for the loops)
 from torchrl_cadm.training.config import upgrade_config
@@ -85,9 +86,19 @@ def load_config(run_dir: str) -> dict:
     return upgrade_config(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
 
 
+def temp_file(directory: str, suffix: str = "") -> tuple[int, str]:
+    """``(fd, path)`` of a new temporary file in ``directory`` with the permissions a plain ``open`` would give it
+    (``tempfile.mkstemp`` makes it owner-only; the file it replaces must stay readable by whoever could read it)."""
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    return fd, tmp
+
+
 def write_text_atomic(path: str, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and :func:`os.replace`."""
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
+    fd, tmp = temp_file(os.path.dirname(os.path.abspath(path)))
     with os.fdopen(fd, "w") as f:
         f.write(text)
     os.replace(tmp, path)
@@ -137,6 +148,7 @@ def plot_learning_curve(history: Sequence[Mapping], path: str, title: str = "", 
         xs, ms, ss = zip(*pts)
         ax.errorbar(xs, ms, yerr=ss, marker="o", capsize=3, label=regime)
     ax.set_xlabel(xlabel)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations and updates are whole numbers
     ax.set_ylabel("evaluation return (mean of corner means)")
     ax.set_title(title)
     if regimes:

@@ -162,6 +162,8 @@ def test_resume_from_the_command_line_keeps_what_it_was_not_given(tmp_path):
     assert (out["config"]["protocol"]["iterations"], out["config"]["logger"], out["config"]["progress"]) == (3, "none",
                                                                                                           False)
     assert not (tmp_path / "run" / "logs").exists()
+    with pytest.raises(ValueError, match=r"has run 3 already \(protocol.iterations\); protocol.iterations=2 would"):
+        train({"resume": str(tmp_path / "run"), "protocol": {"iterations": 2}}, verbose=False)
 
 
 def test_resume_refuses_an_override_it_cannot_honour(tmp_path):

@@ -22,6 +22,10 @@ class PPOKind(RunKind):
     ``<method>-<task>-ppo-s<seed>``."""
 
     resumable = ("collector.total_frames", "progress", "logger")
+    length_key = "collector.total_frames"
+
+    def done(self, results: Mapping) -> int:
+        return int(results.get("frames", 0))
 
     def resolve(self, cfg: Mapping) -> dict:
         return resolve_ppo_config(cfg)

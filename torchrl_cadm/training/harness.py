@@ -141,6 +141,10 @@ class ModelBasedKind(RunKind):
     """The model-based recipes: :func:`~torchrl_cadm.training.config.resolve_config` configs."""
 
     resumable = ("protocol.iterations", "progress", "logger")
+    length_key = "protocol.iterations"
+
+    def done(self, results: Mapping) -> int:
+        return len(results.get("iterations", []))  # one record per iteration run
 
     def resolve(self, cfg: Mapping) -> dict:
         return resolve_config(cfg)

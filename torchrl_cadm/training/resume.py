@@ -121,6 +121,14 @@ def _resolves_to(saved: Mapping, key: str, value, kind: RunKind):
         return None
 
 
+def _check_not_shorter(where, kind: RunKind, key: str, value) -> None:
+    """A resume may make a run longer, not shorter than what it has already run."""
+    results = rd.read_json(os.path.join(str(where), rd.RESULTS_NAME)) if key == kind.length_key else None
+    if results is not None and isinstance(value, int) and value < kind.done(results):
+        raise ValueError(f"resume={where} has run {kind.done(results)} already ({key}); {key}={value} would end it "
+                         f"before that: give at least {kind.done(results)}")
+
+
 def resume_config(cfg: Mapping, kind: RunKind, *, explicit: set[str] | None = None,
                   recipe_method: str | None = None) -> dict:
     """The saved config of the run ``cfg["resume"]``, with the ``kind.resumable`` values ``cfg`` gives, resolved.
@@ -144,6 +152,7 @@ def resume_config(cfg: Mapping, kind: RunKind, *, explicit: set[str] | None = No
     for key in kind.resumable:  # only what was given: a command line's config holds every key, at its defaults
         value = _get(cfg, key)
         if value is not None and any(key == k or key.startswith(k + ".") for k in explicit):
+            _check_not_shorter(cfg["resume"], kind, key, value)
             _set(saved, key, value)
     saved["resume"] = None
     saved["run_dir"] = os.path.abspath(str(cfg["resume"]))

@@ -17,6 +17,12 @@ class RunKind:
     """
 
     resumable: tuple[str, ...] = ()
+    #: the resumable key that sets the run's length, and the ``results.json`` entry saying how far it got
+    length_key: str = ""
+
+    def done(self, results: Mapping) -> int:
+        """How far a run got, in the unit of :attr:`length_key`, from its ``results.json``."""
+        raise NotImplementedError
 
     def resolve(self, cfg: Mapping) -> dict:
         """The resolved, validated config."""

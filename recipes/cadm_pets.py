@@ -3,12 +3,12 @@ member with its own CaDM context encoder, trained with the forward + backward pr
 
     python recipes/cadm_pets.py [task=pendulum] [preset=cpu|paper|tiny] [seed=0] [key=value ...]
 
-Composition: the context encoder g (``ContextEncoder``, one per member), the forward model f
-(``CaDMWorldModel``), the backward model b (``BackwardModel``), their loss (``CaDMLoss``, future + backward), the
-planner over f (random shooting or CEM), the policy g -> planner; each iteration collects whole episodes with a
-TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate
-/ extreme corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run
-directory, resume, logging and checkpoints its ``Run``.
+Composition: the context encoder g (``ContextEncoder``, one per member), the forward model f (``CaDMWorldModel``),
+the backward model b (``BackwardModel``), their loss (``CaDMLoss``, future + backward), the planner over f (random
+shooting or CEM), the policy g -> planner; each iteration collects whole episodes with a TorchRL ``Collector``,
+extends the replay buffer, fits, and evaluates on the train / moderate / extreme corners. The iterations are the
+package's ``iterate`` (torchrl_cadm/training/model_based.py); the run directory, resume, logging and checkpoints its
+``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/cadm_pets.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

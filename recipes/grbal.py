@@ -7,8 +7,8 @@ Composition: the meta-trained model (``GrBALDynamics``), its MAML loss (``GrBALL
 (``GrBALHistoryPacker``) that hands the planner each env's last M real transitions, the planner (it adapts the
 weights per env every step), the policy packer -> planner; each iteration collects whole episodes with a TorchRL
 ``Collector`` (inside ``collect``), extends the replay buffer, fits, and evaluates on the train / moderate / extreme
-corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run
-directory, resume, logging and checkpoints its ``Run``.
+corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run directory,
+resume, logging and checkpoints its ``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/grbal.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

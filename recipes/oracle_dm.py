@@ -8,9 +8,9 @@ which a deployed agent cannot: use it for analysis only.
 
 Composition: the oracle context (``PhysicsContext``: the env's true physics, normalized), the dynamics model f
 (``CaDMWorldModel``) reading it, the future-prediction loss (``CaDMLoss``), the planner over f, the policy oracle ->
-planner; each iteration collects whole episodes with a TorchRL ``Collector``, extends the
-replay buffer, fits, and evaluates on the train / moderate / extreme corners. The run directory, resume, logging and
-checkpoints are the package's ``Run``.
+planner; each iteration collects whole episodes with a TorchRL ``Collector``, extends the replay buffer, fits, and
+evaluates on the train / moderate / extreme corners. The run directory, resume, logging and checkpoints are the
+package's ``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/oracle_dm.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

@@ -5,9 +5,9 @@
 Composition: the probabilistic ensemble f (``CaDMWorldModel`` with ``model.ensemble_size`` Gaussian members, no
 context), its one-step negative log-likelihood (``CaDMLoss``), the planner over f with ``planner.particles``
 particles spread over the members, the policy: the planner alone; each iteration collects whole episodes with a
-TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate /
-extreme corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run
-directory, resume, logging and checkpoints its ``Run``.
+TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate / extreme corners. The
+iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run directory, resume, logging
+and checkpoints its ``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/pets.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

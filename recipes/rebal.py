@@ -6,9 +6,9 @@ current physics (Nagabandi et al., ICLR 2019), planned with random shooting.
 Composition: the recurrent model (``ReBALDynamics``, an LSTM), its truncated-BPTT loss (``ReBALLoss``), the state
 tracker (``ReBALStateTracker``) that carries each env's hidden state along its real trajectory, with its primer
 appended to every env, the planner, the policy tracker -> planner; each iteration collects whole episodes with a
-TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate /
-extreme corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run
-directory, resume, logging and checkpoints its ``Run``.
+TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate / extreme corners. The
+iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run directory, resume, logging
+and checkpoints its ``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/rebal.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

@@ -4,9 +4,9 @@
 
 Composition: the history stacker (``StackedHistoryEncoder``: the last K transitions as the context), the dynamics
 model f (``CaDMWorldModel``) reading it, their future-prediction loss (``CaDMLoss``), the planner over f, the policy
-stacker -> planner; each iteration collects whole episodes with a TorchRL ``Collector``,
-extends the replay buffer, fits, and evaluates on the train / moderate / extreme corners. The run directory, resume,
-logging and checkpoints are the package's ``Run``.
+stacker -> planner; each iteration collects whole episodes with a TorchRL ``Collector``, extends the replay buffer,
+fits, and evaluates on the train / moderate / extreme corners. The run directory, resume, logging and checkpoints
+are the package's ``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/stacked_dm.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

@@ -4,9 +4,9 @@
 
 Composition: the dynamics model f (``CaDMWorldModel`` without a context), its one-step loss (``CaDMLoss``), the
 planner over f (random shooting or CEM), the policy: the planner alone; each iteration collects whole episodes with
-a TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate
-/ extreme corners. The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run
-directory, resume, logging and checkpoints its ``Run``.
+a TorchRL ``Collector``, extends the replay buffer, fits, and evaluates on the train / moderate / extreme corners.
+The iterations are the package's ``iterate`` (torchrl_cadm/training/model_based.py); the run directory, resume,
+logging and checkpoints its ``Run``.
 Values: torchrl_cadm/conf (composed by recipes/config/vanilla_dm.yaml; checked by ``torchrl_cadm.training.config``).
 """
 

@@ -24,12 +24,12 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_cadm.envs import get_task, make_env
+from torchrl_cadm.envs import episode_steps, get_task, make_env
 from torchrl_cadm.modelfree import build_ppo, encoder_run
 from torchrl_cadm.modelfree.ppo import PPO, EpisodeReturns, update
 from torchrl_cadm.training import evaluate, make_eval_env
 from torchrl_cadm.training.cli import hydra_main
-from torchrl_cadm.training.collection import set_episode_length
+from torchrl_cadm.training.collection import prepare_env
 from torchrl_cadm.training.harness import Run, parameters
 
 
@@ -70,20 +70,16 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
                                     **({"encoder_run": encoder} if encoder else {}),
                                     **({"probe_curve": probe_curve} if probe_curve else {})})
 
-        steps = e["max_episode_steps"] or task.episode_length
-        env = make_env(task, "train", num_envs=e["num_envs"], seed=cfg["seed"], device=cfg["device"],
-                       history_length=e["history_length"])
-        set_episode_length(env, steps)
+        steps = episode_steps(task, e["max_episode_steps"])
         primer = getattr(parts["conditioning"], "make_tensordict_primer", None)  # PPO + PC / EP carry state
-        if primer is not None:
-            env = env.append_transform(primer())
+        transforms = (lambda: [primer()]) if primer is not None else None
+        env = prepare_env(make_env(task, "train", num_envs=e["num_envs"], seed=cfg["seed"], device=cfg["device"],
+                                   history_length=e["history_length"]), steps, transforms)
         eval_env, layout = None, None
         if ev["episodes_per_corner"] > 0:
             eval_env, layout = make_eval_env(task, ev["regimes"], ev["episodes_per_corner"],
                                              history_length=e["history_length"], device=cfg["device"])
-            set_episode_length(eval_env, steps)
-            if primer is not None:
-                eval_env = eval_env.append_transform(primer())
+            eval_env = prepare_env(eval_env, steps, transforms)
         run.close_at_end(env, eval_env)
         fpb, total = c["frames_per_batch"], c["total_frames"]
         buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(fpb, device=cfg["device"]),

@@ -13,7 +13,7 @@ from torchrl_cadm.envs.presets import REGIMES, TASK_PRESETS
 from torchrl_cadm.envs.randomize import RandomizePhysics, regime_corners, sample_parameters
 from torchrl_cadm.envs.registration import register_gymnasium_envs
 from torchrl_cadm.envs.serial import make_single_env
-from torchrl_cadm.envs.task import Task, check_regime, get_task, register_task, task_names
+from torchrl_cadm.envs.task import Task, check_regime, episode_steps, get_task, register_task, task_names
 
 register_gymnasium_envs()
 
@@ -28,6 +28,7 @@ __all__ = [
     "TransitionHistory",
     "check_regime",
     "default_backend",
+    "episode_steps",
     "get_task",
     "make_env",
     "make_single_env",

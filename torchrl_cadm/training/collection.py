@@ -3,7 +3,8 @@
 :func:`collect` gives each of the ``num_envs`` envs its own quota of episodes and keeps each env's first episodes
 whole; :func:`renumber_trajectories` makes the collector's trajectory ids unique across calls (a replay buffer keeps
 the episodes of every iteration apart); :func:`set_episode_length` truncates a ``make_env``-style env;
-:func:`append_transforms` appends a method's own transforms (ReBAL's recurrent-state primer).
+:func:`append_transforms` appends a method's own transforms (ReBAL's recurrent-state primer); :func:`prepare_env`
+does both for a recipe's env.
 
 Example:
     >>> from torchrl_cadm.envs import make_env
@@ -133,6 +134,13 @@ def renumber_trajectories(data, first_id: int) -> tuple:
     ids = data.get(TRAJ_KEY)
     data.set(TRAJ_KEY, ids + first_id)
     return data, first_id + int(ids.max()) + 1
+
+
+def prepare_env(env, steps: int, make_transforms: Callable[[], list] | None = None):
+    """A ``make_env``-style env truncated to ``steps`` per episode, with a method's own transforms appended (see
+    :func:`append_transforms`); return the env to use."""
+    set_episode_length(env, steps)
+    return append_transforms(env, make_transforms)
 
 
 def append_transforms(env, make_transforms: Callable[[], list] | None):

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from torchrl_cadm.envs import get_task
 from torchrl_cadm.methods import MethodParts
-from torchrl_cadm.training.collection import append_transforms, collect, renumber_trajectories, set_episode_length
+from torchrl_cadm.training.collection import collect, prepare_env, renumber_trajectories
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env
 from torchrl_cadm.training.fit import fit_model
 from torchrl_cadm.training.harness import Run
@@ -43,14 +43,12 @@ def iterate(run: Run, parts: MethodParts, *, train_env, buffer, optimizer) -> No
     state = run.restore(modules=parts.modules, optimizer=optimizer, buffer=buffer)
     next_traj = state.get("next_traj_id", 0)  # the trajectory id of the next collected episode
     steps = run.episode_length
-    set_episode_length(train_env, steps)
-    train_env = append_transforms(train_env, parts.env_transforms)
+    train_env = prepare_env(train_env, steps, parts.env_transforms)
     eval_env, layout = None, None
     if p["eval_episodes_per_corner"] > 0:  # the corners of every evaluation regime, a fixed seed
         eval_env, layout = make_eval_env(get_task(cfg["task"]), p["eval_regimes"], p["eval_episodes_per_corner"],
                                          history_length=m["history_length"], device=cfg["device"])
-        set_episode_length(eval_env, steps)
-        eval_env = append_transforms(eval_env, parts.env_transforms)
+        eval_env = prepare_env(eval_env, steps, parts.env_transforms)
     run.close_at_end(train_env, eval_env)
     run.progress_bar(p["iterations"])
     for it in run.iterations(p["iterations"]):

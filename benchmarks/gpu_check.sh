@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The GPU measurements of docs/scaling.md ("Measuring on a GPU") as one script, sized for a 10-minute slot:
+#   1. planner_speed.py --compile at fp32, TF32 and bf16 (both planner configs, B = 10 envs, paper sizes),
+#   2. model_speed.py (the batched ensemble MLP),
+#   3. a short preset=paper PE-TS + CaDM HalfCheetah run (iteration 0 random, then planned iterations) for the
+#      wall time per iteration; its results.json and progress log are kept.
+# Each step has its own time limit, so a slow step costs its own numbers, not the others'.
+#
+#   bash benchmarks/gpu_check.sh                        # on a CUDA machine; writes into $OUT or benchmarks/results/gpu
+#   DEVICE=cpu QUICK=1 bash benchmarks/gpu_check.sh     # the script itself, at toy sizes, on a CPU (seconds)
+#
+# Packages the machine lacks can travel as wheels in $WHEELS (default ./.whl, made by benchmarks/fetch_wheels.sh;
+# installed into /tmp/site first; WHEELS=none skips them).
+set -uo pipefail
+DEVICE=${DEVICE:-cuda}
+QUICK=${QUICK:-0}
+DEST=${OUT:-benchmarks/results/gpu}
+WHEELS=${WHEELS:-.whl}
+PYTHON=${PYTHON:-python3}
+mkdir -p "$DEST"
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=${OMP_NUM_THREADS:-4}
+if [ "$WHEELS" != none ] && compgen -G "$WHEELS/*.whl" >/dev/null; then
+    "$PYTHON" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl \
+        || { echo "wheel install failed"; exit 3; }
+    export PYTHONPATH=/tmp/site:$PWD
+else
+    export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+fi
+
+if [ "$QUICK" = 1 ]; then
+    PLANNER_ARGS=(--quick --envs 2 --horizon 5 --iterations 2 --repeats 1 --hidden 32 32 --configs vanilla_cadm --no-stock)
+    MODEL_ARGS=(--train-rows 32 --infer-rows 60 --repeats 2 --iters 1)
+    RUN_ARGS=(preset=tiny protocol.iterations=2)
+    LIMITS=(120 120 300)
+    [ "$DEVICE" = cpu ] && PRECISIONS=(fp32) || PRECISIONS=(fp32 tf32 bf16)
+else
+    PLANNER_ARGS=(--compile)
+    MODEL_ARGS=()
+    RUN_ARGS=(preset=paper protocol.iterations=3 protocol.eval_every=3 protocol.eval_episodes_per_corner=1)
+    LIMITS=(200 80 270)
+    PRECISIONS=(fp32 tf32 bf16)
+fi
+
+step() {  # step NAME LIMIT_S COMMAND...: run one step under its limit, log it, say how it ended
+    local name=$1 limit=$2; shift 2
+    local start=$SECONDS
+    echo "== $name (limit ${limit} s): $*"
+    timeout "$limit" "$@" 2>&1 | tee "$DEST/$name.log"
+    local rc=${PIPESTATUS[0]}
+    echo "== $name: exit $rc after $((SECONDS - start)) s"
+    echo "$name rc=$rc wall_s=$((SECONDS - start))" >>"$DEST/steps.txt"
+}
+
+: >"$DEST/steps.txt"
+"$PYTHON" - <<'EOF' | tee "$DEST/device.txt"
+import platform, torch
+gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no CUDA device"
+print(f"torch {torch.__version__}, python {platform.python_version()}, {gpu}")
+EOF
+
+step planner_speed "${LIMITS[0]}" "$PYTHON" benchmarks/planner_speed.py --device "$DEVICE" --precisions "${PRECISIONS[@]}" \
+    "${PLANNER_ARGS[@]}" --out "$DEST/planner_speed_$DEVICE.json"
+step model_speed "${LIMITS[1]}" "$PYTHON" benchmarks/model_speed.py --device "$DEVICE" "${MODEL_ARGS[@]}" \
+    --out "$DEST/model_speed_$DEVICE.json"
+step paper_run "${LIMITS[2]}" "$PYTHON" recipes/cadm_pets.py task=halfcheetah device="$DEVICE" progress=false \
+    "${RUN_ARGS[@]}" run_dir=/tmp/gpu_check_run
+cp /tmp/gpu_check_run/results.json "$DEST/paper_run_results.json" 2>/dev/null || echo "no results.json from the run"
+cat "$DEST/steps.txt"

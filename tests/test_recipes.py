@@ -344,6 +344,34 @@ def test_cli_prints_the_resolved_config(task, hidden):
     assert OmegaConf.to_container(OmegaConf.create(proc.stdout))["model"]["hidden"] == hidden
 
 
+@pytest.mark.parametrize("recipe, args, key", [("stacked_dm", ["task=ant", "--resolve"], "task"),
+                                               ("ppo", ["env.task=ant", "--resolve"], "env.task")])
+def test_cli_help_lists_the_valid_choices_then_the_config(recipe, args, key):
+    from torchrl_cadm.envs.task import registered_tasks
+    from torchrl_cadm.training.config import LOGGERS, PRESETS
+
+    proc = subprocess.run([sys.executable, f"recipes/{recipe}.py", "--help", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    head, config = proc.stdout.split("== Config ==")
+    assert head.startswith(f"recipes/{recipe}.py: ")
+    choices = {line.split("=", 1)[0].strip(): line.split("=", 1)[1] for line in head.splitlines() if "=  " in line}
+    assert set(choices[key].split()) - {"|"} == set(registered_tasks())
+    assert set(choices["logger"].split()) - {"|"} == set(LOGGERS)
+    launchers = {p.stem for p in (ROOT / "recipes" / "config" / "hydra" / "launcher").glob("*.yaml")}
+    assert set(choices["hydra/launcher"].split()) - {"|"} == launchers
+    if recipe == "ppo":
+        assert "preset" not in choices and "ppo_cadm" in choices["method"]
+    else:
+        assert set(choices["preset"].split("(")[0].split()) - {"|"} == set(PRESETS)
+    from omegaconf import OmegaConf
+
+    listing = OmegaConf.create(config.split("\n\n", 1)[1].rsplit("Docs:", 1)[0])  # resolved for this command line
+    assert OmegaConf.select(listing, key) == "ant"
+    if recipe != "ppo":
+        assert list(listing.model.hidden) == [200, 200, 200, 200]
+
+
 def test_presets_are_the_preset_files():
     from torchrl_cadm.training.config import PRESETS
 

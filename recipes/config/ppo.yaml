@@ -6,6 +6,8 @@ defaults:
   - _self_
 
 hydra:
+  help:
+    template: ${cadm.recipe_help:ppo}
   searchpath:
     - pkg://torchrl_cadm.conf.model_free
   run:

@@ -8,6 +8,8 @@ defaults:
   - _self_
 
 hydra:
+  help:
+    template: ${cadm.recipe_help:rebal}
   searchpath:
     - pkg://torchrl_cadm.conf
   run:

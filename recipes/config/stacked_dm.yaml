@@ -8,6 +8,8 @@ defaults:
   - _self_
 
 hydra:
+  help:
+    template: ${cadm.recipe_help:stacked_dm}
   searchpath:
     - pkg://torchrl_cadm.conf
   run:

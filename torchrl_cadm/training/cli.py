@@ -28,6 +28,7 @@ import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 
+from torchrl_cadm.training import recipe_help
 from torchrl_cadm.training.overrides import check_overrides
 
 EXIT_BAD_CONFIG = 2
@@ -175,6 +176,7 @@ def hydra_main(config_name: str, script_file: str, train_fn: Callable[..., dict]
         run_config(cfg, train_fn, argv=argv, multirun=argv is not None, explicit=explicit_overrides())
 
     def main() -> None:
+        recipe_help.register(config_path)
         try:  # before hydra composes: its own message for an unknown key is a traceback with exit code 1
             check_overrides(config_name, sys.argv[1:])
         except ValueError as err:

@@ -1,0 +1,81 @@
+"""The text of a recipe's ``--help``: what the recipe runs, the valid values of its main keys, how to sweep, and then
+hydra's listing of every key.
+
+Each recipe config sets ``hydra.help.template: ${cadm.recipe_help:<config name>}``; this module registers that
+resolver (:func:`register`, called by :func:`~torchrl_cadm.training.cli.hydra_main`). Hydra's own listing of config
+groups stays empty for these recipes (their groups live in the package, ``torchrl_cadm/conf``), so the choices are
+listed here, from the same registries that validate them.
+
+Example:
+    >>> print(help_template("pets", ["joblib_cpu"]).splitlines()[0])
+    recipes/pets.py: PE-TS, a model-based run (collect episodes, fit the model, plan with it, evaluate).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+from omegaconf import OmegaConf
+
+PPO_CONFIG = "ppo"
+DEVICES = "cpu | cuda | cuda:N"
+
+
+def _choices(values: Sequence[str]) -> str:
+    return " | ".join(values)
+
+
+def help_template(config_name: str, launchers: Sequence[str]) -> str:
+    """The ``hydra.help.template`` of the recipe whose config is ``config_name`` (a ``string.Template``: ``$CONFIG``
+    is hydra's listing of the config, ``$$`` a dollar sign)."""
+    import torchrl_cadm.envs  # noqa: F401  (registers the tasks)
+    from torchrl_cadm.envs.task import registered_tasks
+    from torchrl_cadm.training.config import LOGGERS, PRESETS
+
+    script = f"recipes/{config_name}.py"
+    tasks = _choices(sorted(registered_tasks()))
+    if config_name == PPO_CONFIG:
+        from torchrl_cadm.modelfree.config import METHOD_LABELS
+
+        lines = [f"{script}: PPO with or without a context (the paper's Table 2), one run per command line.", "",
+                 f"  python {script} method=ppo_cadm env.task=pendulum context.cadm_run_dir=RUN_DIR seed=3",
+                 f"  python {script} -m method=ppo,stacked_ppo env.task=cartpole seed=0,1,2", "",
+                 "Main keys:",
+                 f"  method=          {_choices(list(METHOD_LABELS))}",
+                 f"  env.task=        {tasks}"]
+    else:
+        from torchrl_cadm.methods import get_method
+
+        lines = [f"{script}: {get_method(config_name).label}, a model-based run (collect episodes, fit the model, plan "
+                 f"with it, evaluate).", "",
+                 f"  python {script} task=halfcheetah preset=paper seed=3",
+                 f"  python {script} -m task=cartpole,pendulum seed=0,1,2", "",
+                 "Main keys:",
+                 f"  task=            {tasks}",
+                 f"  preset=          {_choices(PRESETS)}  (the paper's protocol; minutes on a 2-core CPU; seconds)"]
+    lines += [f"  device=          {DEVICES}",
+              f"  logger=          {_choices(LOGGERS)}",
+              "  resume=          a run directory to continue, or auto (with run_dir=: continue it if it exists)",
+              f"  hydra/launcher=  {_choices(launchers)}",
+              "                   (with -m; pip install -e \".[cluster]\"; docs/scaling.md)",
+              "",
+              "== Config ==",
+              "Every key with its default; override any with key=value."]
+    if config_name == PPO_CONFIG:
+        lines += [f"Add --resolve to list the values a command line gives (python {script} env.task=ant --help --resolve)."]
+    else:
+        lines += ["Values written $${cadm.per_task:A,B} are A on cartpole / pendulum and B on the other tasks; add",
+                  f"--resolve to list the values a command line gives (python {script} task=ant --help --resolve)."]
+    lines += ["",
+              "$CONFIG",
+              "Docs: docs/recipes.md. Hydra's own flags: --hydra-help."]
+    return "\n".join(lines) + "\n"
+
+
+def register(config_dir: str) -> None:
+    """Register the ``cadm.recipe_help`` resolver for the recipes whose configs are in ``config_dir``."""
+    launcher_dir = os.path.join(config_dir, "hydra", "launcher")
+    launchers = sorted(f[:-5] for f in os.listdir(launcher_dir) if f.endswith(".yaml")) if os.path.isdir(
+        launcher_dir) else []
+    OmegaConf.register_new_resolver("cadm.recipe_help", lambda name: help_template(name, launchers), replace=True)

@@ -4,7 +4,8 @@
 #   2. model_speed.py (the batched ensemble MLP),
 #   3. a short preset=paper PE-TS + CaDM HalfCheetah run (iteration 0 random, then planned iterations) for the
 #      wall time per iteration; its results.json and progress log are kept.
-# Each step has its own time limit, so a slow step costs its own numbers, not the others'.
+# Each step has its own time limit, so a slow step costs its own numbers, not the others'. steps.txt names the
+# device and says how each step ended; with the JSON files and logs that is 7 files (a device call returns 8 at most).
 #
 #   bash benchmarks/gpu_check.sh                        # on a CUDA machine; writes into $OUT or benchmarks/results/gpu
 #   DEVICE=cpu QUICK=1 bash benchmarks/gpu_check.sh     # the script itself, at toy sizes, on a CPU (seconds)
@@ -52,7 +53,7 @@ step() {  # step NAME LIMIT_S COMMAND...: run one step under its limit, log it, 
 }
 
 : >"$DEST/steps.txt"
-"$PYTHON" - <<'EOF' | tee "$DEST/device.txt"
+"$PYTHON" - <<'EOF' | tee -a "$DEST/steps.txt"
 import platform, torch
 gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no CUDA device"
 print(f"torch {torch.__version__}, python {platform.python_version()}, {gpu}")

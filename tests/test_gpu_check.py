@@ -19,7 +19,9 @@ def test_gpu_check_script_runs_every_step_at_toy_sizes(tmp_path):
     proc = subprocess.run(["bash", "benchmarks/gpu_check.sh"], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=280)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    steps = dict(line.split(" ", 1) for line in (tmp_path / "steps.txt").read_text().splitlines())
+    device, *lines = (tmp_path / "steps.txt").read_text().splitlines()
+    assert device.startswith("torch ") and device.endswith("no CUDA device")
+    steps = dict(line.split(" ", 1) for line in lines)
     assert set(steps) == {"planner_speed", "model_speed", "paper_run"}
     assert all(v.startswith("rc=0 ") for v in steps.values()), steps
     planner = json.loads((tmp_path / "planner_speed_cpu.json").read_text())
@@ -30,4 +32,4 @@ def test_gpu_check_script_runs_every_step_at_toy_sizes(tmp_path):
     assert run["task"] == "halfcheetah" and run["method"] == "cadm_pets"
     assert [it["iteration"] for it in run["iterations"]] == [0, 1]
     assert all(it["time_s"]["iteration"] > 0 for it in run["iterations"])
-    assert "torch" in (tmp_path / "device.txt").read_text()
+    assert len(list(tmp_path.iterdir())) == 7

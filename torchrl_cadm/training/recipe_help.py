@@ -18,7 +18,8 @@ from collections.abc import Sequence
 
 from omegaconf import OmegaConf
 
-PPO_CONFIG = "ppo"
+from torchrl_cadm.training.overrides import PPO_CONFIG
+
 DEVICES = "cpu | cuda | cuda:N"
 
 

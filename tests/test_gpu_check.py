@@ -22,14 +22,17 @@ def test_gpu_check_script_runs_every_step_at_toy_sizes(tmp_path):
     device, *lines = (tmp_path / "steps.txt").read_text().splitlines()
     assert device.startswith("torch ") and device.endswith("no CUDA device")
     steps = dict(line.split(" ", 1) for line in lines)
-    assert set(steps) == {"planner_speed", "model_speed", "paper_run"}
+    assert set(steps) == {"planner_speed", "planner_compile", "model_speed", "paper_run"}
     assert all(v.startswith("rc=0 ") for v in steps.values()), steps
-    planner = json.loads((tmp_path / "planner_speed_cpu.json").read_text())
-    assert planner["meta"]["gpu"] is None and planner["results"]
+    for name in ("planner_speed", "planner_compile"):
+        planner = json.loads((tmp_path / f"{name}_cpu.json").read_text())
+        assert planner["meta"]["gpu"] is None and planner["results"]
+    assert "compiled_ms_per_plan" in planner["results"][0]
     model = json.loads((tmp_path / "model_speed_cpu.json").read_text())
     assert model["meta"]["device"] == "cpu" and model["cases"]
     run = json.loads((tmp_path / "paper_run_results.json").read_text())
     assert run["task"] == "halfcheetah" and run["method"] == "cadm_pets"
-    assert [it["iteration"] for it in run["iterations"]] == [0, 1]
+    assert [it["iteration"] for it in run["iterations"]] == [0, 1, 2]
     assert all(it["time_s"]["iteration"] > 0 for it in run["iterations"])
-    assert len(list(tmp_path.iterdir())) == 7
+    assert all(it["time_s"]["eval"] < 0.01 for it in run["iterations"])  # no evaluation: collection and fit only
+    assert len(list(tmp_path.iterdir())) == 6 and "== paper_run: exit 0" in (tmp_path / "log.txt").read_text()

@@ -23,7 +23,7 @@ from omegaconf import OmegaConf
 
 from torchrl_cadm import conf
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
-from torchrl_cadm.training.config import check_keys
+from torchrl_cadm.training.config import LOGGERS, check_keys
 
 #: the row of each method in the paper's Table 2
 METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC",
@@ -39,7 +39,6 @@ _PAPER = {
     "context": {"pc_latent_dim": 10, "pc_hidden": [256, 128, 64]},
     "eval": {"every_frames": 10_000},
 }
-_LOGGERS = ("csv", "tensorboard", "wandb", "none")
 
 
 def paper_total_frames(task: str) -> int:
@@ -97,7 +96,7 @@ def validate_ppo_config(cfg: Mapping) -> None:
     _require(cfg["method"] in CONDITIONINGS,
              f"unknown method {cfg['method']!r}; valid methods: {', '.join(CONDITIONINGS)}")
     task = get_task(cfg["env"]["task"])
-    _require(cfg["logger"] in _LOGGERS, f"unknown logger {cfg['logger']!r}; valid loggers: {', '.join(_LOGGERS)}")
+    _require(cfg["logger"] in LOGGERS, f"unknown logger {cfg['logger']!r}; valid loggers: {', '.join(LOGGERS)}")
     _int_at_least(cfg["seed"], "seed", 0)
     check_device(cfg["device"])
     _require(cfg["threads"] is None or (isinstance(cfg["threads"], int) and cfg["threads"] >= 1),

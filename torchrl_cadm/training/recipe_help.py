@@ -37,14 +37,16 @@ def help_template(config_name: str, launchers: Sequence[str]) -> str:
     script = f"recipes/{config_name}.py"
     tasks = _choices(sorted(registered_tasks()))
     if config_name == PPO_CONFIG:
-        from torchrl_cadm.modelfree.config import METHOD_LABELS
+        from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
 
         lines = [f"{script}: PPO with or without a context (the paper's Table 2), one run per command line.", "",
                  f"  python {script} method=ppo_cadm env.task=pendulum context.cadm_run_dir=RUN_DIR seed=3",
                  f"  python {script} -m method=ppo,stacked_ppo env.task=cartpole seed=0,1,2", "",
                  "Main keys:",
-                 f"  method=          {_choices(list(METHOD_LABELS))}",
+                 f"  method=          {_choices(CONDITIONINGS)}",
                  f"  env.task=        {tasks}"]
+        resolve_note = [f"Add --resolve to list the values a command line gives (python {script} env.task=ant --help "
+                        f"--resolve)."]
     else:
         from torchrl_cadm.methods import get_method
 
@@ -55,6 +57,8 @@ def help_template(config_name: str, launchers: Sequence[str]) -> str:
                  "Main keys:",
                  f"  task=            {tasks}",
                  f"  preset=          {_choices(PRESETS)}  (the paper's protocol; minutes on a 2-core CPU; seconds)"]
+        resolve_note = ["Values written $${cadm.per_task:A,B} are A on cartpole / pendulum and B on the other tasks; add",
+                        f"--resolve to list the values a command line gives (python {script} task=ant --help --resolve)."]
     lines += [f"  device=          {DEVICES}",
               f"  logger=          {_choices(LOGGERS)}",
               "  resume=          a run directory to continue, or auto (with run_dir=: continue it if it exists)",
@@ -62,13 +66,9 @@ def help_template(config_name: str, launchers: Sequence[str]) -> str:
               "                   (with -m; pip install -e \".[cluster]\"; docs/scaling.md)",
               "",
               "== Config ==",
-              "Every key with its default; override any with key=value."]
-    if config_name == PPO_CONFIG:
-        lines += [f"Add --resolve to list the values a command line gives (python {script} env.task=ant --help --resolve)."]
-    else:
-        lines += ["Values written $${cadm.per_task:A,B} are A on cartpole / pendulum and B on the other tasks; add",
-                  f"--resolve to list the values a command line gives (python {script} task=ant --help --resolve)."]
-    lines += ["",
+              "Every key with its default; override any with key=value.",
+              *resolve_note,
+              "",
               "$CONFIG",
               "Docs: docs/recipes.md. Hydra's own flags: --hydra-help."]
     return "\n".join(lines) + "\n"

@@ -45,9 +45,10 @@ _COST = {"ppo_ep": 9, "ppo_pc": 8, "stacked_ppo": 7, "ppo": 6, "ppo_cadm": 6, "c
 
 class Job:
     def __init__(self, name: str, run_dir: str, cmd: list[str], method: str, after: tuple[str, ...] = (),
-                 group: int = 0):
+                 group: int = 0, seed: int = 0):
         self.name, self.run_dir, self.cmd, self.method, self.after = name, run_dir, cmd, method, after
         self.group = group  # jobs of a lower group start first (Table 1 before Table 2)
+        self.seed = seed  # then lower seeds: the runs of one seed (a CaDM row and its baseline) finish together
         self.proc: subprocess.Popen | None = None
         self.log = None
         self.start = 0.0
@@ -87,7 +88,7 @@ def table1_jobs(methods, tasks, seeds, preset: str, root: str, device: str = "cp
                 run_dir = os.path.join(root, "table1", f"{method}-{task}-{preset}-s{seed}")
                 cmd = [sys.executable, os.path.join(ROOT, "recipes", f"{method}.py"), f"task={task}", f"seed={seed}",
                        f"preset={preset}", f"device={device}", "progress=false", "threads=1", f"run_dir={run_dir}"]
-                jobs.append(Job(os.path.basename(run_dir), run_dir, cmd, method))
+                jobs.append(Job(os.path.basename(run_dir), run_dir, cmd, method, seed=int(seed)))
     return jobs
 
 
@@ -106,7 +107,7 @@ def table2_jobs(methods, tasks, seeds, frames: dict, preset: str, root: str, dev
                     extra.append(f"context.cadm_run_dir={os.path.join(root, 'table1', encoder_run)}")
                     after = (encoder_run,)
                 cmd = table2.ppo_command(method, task, seed, budget, run_dir, extra)
-                jobs.append(Job(name, run_dir, cmd, method, after, group=1))
+                jobs.append(Job(name, run_dir, cmd, method, after, group=1, seed=int(seed)))
     return jobs
 
 
@@ -129,10 +130,11 @@ def run_all(jobs: list[Job], workers: int, commit: str | None = None) -> list[st
     done = {j.name for j in jobs if j.finished()}
     for name in sorted(done):
         print(f"skip {name} (complete)", flush=True)
-    # dependencies of another job first, then by group (Table 1 first), the longest runs first within a group
+    # dependencies of another job first, then by group (Table 1 first), then by seed (a seed's paired rows finish
+    # together, so a session that ends early leaves whole pairs), the longest runs first within a seed
     needed = {a for j in jobs for a in j.after}
     queue = sorted((j for j in jobs if j.name not in done),
-                   key=lambda j: (j.name not in needed, j.group, -_COST.get(j.method, 1)))
+                   key=lambda j: (j.name not in needed, j.group, j.seed, -_COST.get(j.method, 1)))
     running: list[Job] = []
     failed: list[str] = []
     while queue or running:

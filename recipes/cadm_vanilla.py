@@ -52,8 +52,7 @@ def main(cfg=None, **run_options) -> dict:
         task = get_task(cfg["task"])
         parts = build(task, cfg)
         optimizer = torch.optim.Adam(parameters(*parts.modules.values(), parts.loss), lr=float(p["lr"]))
-        buffer = make_replay_buffer(p["iterations"] * p["episodes_per_iteration"] * run.episode_length + 1,
-                                    segment_length=m["future_length"], batch_size=p["batch_size"])
+        buffer = make_replay_buffer(run.buffer_capacity, segment_length=m["future_length"], batch_size=p["batch_size"])
         train_env = make_env(task, "train", num_envs=p["num_envs"], seed=cfg["seed"], device=cfg["device"],
                              history_length=m["history_length"])
         iterate(run, parts, train_env=train_env, buffer=buffer, optimizer=optimizer)  # collect, fit, evaluate

@@ -3,7 +3,9 @@
 For every method x task x preset (and the PPO methods x tasks, and a few override cases) the resolved config, its
 departures from the paper and every ``ValueError`` text must equal the snapshot, so a change in how the
 configuration is stored or merged cannot silently change a run's numbers. A renamed config key is named once in
-:data:`RENAMED_KEYS`; it is applied to the snapshot's inputs and to its expected outputs before comparing.
+:data:`RENAMED_KEYS`; it is applied to the snapshot's inputs and to its expected outputs before comparing. A key
+added since is named once in :data:`ADDED_KEYS` with the value that keeps the old behaviour: an expected config
+gets it with that value, and an unknown-key message's list of valid keys gets its name.
 """
 
 import importlib.util
@@ -13,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_cadm.training.config import RENAMED_KEYS  # the keys renamed since the snapshot was written
+from torchrl_cadm.training.config import ADDED_KEYS, RENAMED_KEYS  # keys renamed / added since the snapshot
 
 DATA = Path(__file__).resolve().parent / "data"
 
@@ -71,13 +73,37 @@ def rename_text(text: str, renamed=None) -> str:
     return text
 
 
+def add_keys(cfg: dict, added=None) -> dict:
+    """A model-based ``cfg`` with each dotted key of ``added`` (default :data:`ADDED_KEYS`) it lacks set to its
+    value (a PPO config, without a ``planner`` group, is returned as it is)."""
+    added = ADDED_KEYS if added is None else added
+    out = json.loads(json.dumps(cfg))
+    if not isinstance(out.get("planner"), dict):
+        return out
+    for key, value in added.items():
+        group, leaf = key.split(".")
+        out.setdefault(group, {}).setdefault(leaf, value)
+    return out
+
+
+def add_key_names(text: str, added=None) -> str:
+    """An unknown-key message of a group with the added keys of that group in its sorted list of valid keys."""
+    added = ADDED_KEYS if added is None else added
+    match = _UNKNOWN_KEY.match(text)
+    if not match or not match[2].count("."):
+        return text
+    group = match[2].rpartition(".")[0]
+    leaves = set(match[3].split(", ")) | {k.split(".")[1] for k in added if k.split(".")[0] == group}
+    return match[1] + ", ".join(sorted(leaves))
+
+
 def _renamed_outcome(outcome: dict) -> dict:
     out = {}
     for key, value in outcome.items():
         if key == "config":
-            out[key] = rename_keys(value)
+            out[key] = add_keys(rename_keys(value))
         elif key == "error":
-            out[key] = rename_text(value)
+            out[key] = add_key_names(rename_text(value))
         else:
             out[key] = [rename_text(v) for v in value]
     return out

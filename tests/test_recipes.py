@@ -226,7 +226,7 @@ def test_cli_resume_refusals_exit_2_with_one_line(tmp_path):
 @pytest.mark.parametrize("over, message", [
     ({"task": "cartpol"}, "valid tasks: "),
     ({"method": "cadm"}, "valid methods: "),
-    ({"preset": "fast"}, "valid presets: paper, cpu, tiny"),
+    ({"preset": "fast"}, "valid presets: paper, cpu, cpu_mujoco, tiny"),
     ({"protocol": {"episodes_per_iteration": -1}}, "protocol.episodes_per_iteration must be an integer >= 1"),
     ({"protocol": {"eval_episodes_per_corner": -2}}, "eval_episodes_per_corner must be an integer >= 0"),
     ({"model": {"history_length": 25}}, "model.history_length (25) is larger than the episode"),
@@ -318,7 +318,7 @@ def test_hydra_configs_match_the_schema_and_compose():
 
 @pytest.mark.parametrize("recipe, args, message", [
     ("pets", ["planner.candidatez=3"], "unknown config key 'planner.candidatez'; valid keys in planner: alpha,"),
-    ("pets", ["preset=fast"], "unknown preset 'fast'; valid presets: paper, cpu, tiny"),
+    ("pets", ["preset=fast"], "unknown preset 'fast'; valid presets: paper, cpu, cpu_mujoco, tiny"),
     ("pets", ["method=cadm_vanilla"], "recipes/pets.py runs method 'pets'"),
     ("ppo", ["optim.lrr=1"], "unknown config key 'optim.lrr'; valid keys in optim: anneal,"),
     ("ppo", ["method=nope"], "unknown method 'nope'; valid methods: ppo, stacked_ppo, ppo_cadm, ppo_pc, ppo_ep"),

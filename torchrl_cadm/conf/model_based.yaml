@@ -21,15 +21,18 @@ threads: 1              # torch.set_num_threads (null: torch's default); 1 is fa
 protocol:
   iterations: 20                # including iteration 0 (random actions)
   episodes_per_iteration: 10
+  first_iteration_episodes: null  # episodes of iteration 0 (null: episodes_per_iteration)
   num_envs: 10                  # collection envs stepped together
   random_first_iteration: true
-  epochs: 5
+  epochs: 5                     # passes over the data per fit (with patience: the cap)
+  patience: null                # null: every epoch runs; p: stop when the held-out loss has not improved for p epochs, keep the best epoch's parameters
   batch_size: 256               # units (batch_unit) per member per step
   batch_unit: sample            # segment | sample | window (grbal) | episode (rebal): the original's fit, one-step samples
   lr: 1.0e-3                    # Adam
   valid_fraction: 0.1           # held-out episodes
   eval_episodes_per_corner: 10
   eval_every: 1                 # evaluate after every eval_every-th iteration (and the last)
+  eval_iterations: null         # a list: evaluate after exactly these iterations (and the last); null: eval_every decides
   eval_regimes: [train, moderate, extreme]
   eval_seed: 12345              # fixed: the same evaluation episodes after every iteration
   max_episode_steps: null       # null: the task's episode length

@@ -94,6 +94,37 @@ def collect(env, policy, num_episodes: int, seed: int, exclude_keys: Sequence = 
     return data, returns
 
 
+def episode_physics(data, physics_key: str = "physics") -> list[dict]:
+    """The physics of each episode of a :func:`collect` result, in its order: ``[{parameter: value}]``.
+
+    Values are read at each episode's first step (an episode keeps its physics) and rounded to 6 digits; a
+    parameter with more than one entry (e.g. a per-actuator mask) gives a list. ``[]`` when ``data`` holds no
+    ``physics_key`` entries (an env without physics randomization).
+
+    Example:
+        >>> from torchrl_cadm.envs import make_env
+        >>> env = make_env("pendulum", num_envs=2, seed=0, history_length=2)
+        >>> set_episode_length(env, 5)
+        >>> data, _ = collect(env, None, num_episodes=2, seed=0)
+        >>> [sorted(p) for p in episode_physics(data)]
+        [['length', 'mass'], ['length', 'mass']]
+    """
+    if physics_key not in data.keys():
+        return []
+    ids = data.get(TRAJ_KEY).reshape(-1).cpu()
+    first = torch.ones_like(ids, dtype=torch.bool)
+    first[1:] = ids[1:] != ids[:-1]
+    physics = data.get(physics_key)[first.to(data.device)]
+    out = []
+    for i in range(int(first.sum())):
+        row = {}
+        for name, value in physics[i].items():
+            flat = [round(float(v), 6) for v in value.reshape(-1).tolist()]
+            row[name] = flat[0] if len(flat) == 1 else flat
+        out.append(row)
+    return out
+
+
 def _step_counter(env):
     """What holds the truncation limit ``max_steps`` of a ``make_env``-style env: a ``FusedTaskEnv`` (possibly
     under appended transforms) or the ``StepCounter`` of a ``TransformedEnv``."""

@@ -28,6 +28,7 @@ Example:
 from __future__ import annotations
 
 import copy
+import math
 import os
 from collections.abc import Mapping
 
@@ -37,7 +38,9 @@ from omegaconf import ListConfig, OmegaConf
 from torchrl_cadm import conf
 from torchrl_cadm.methods import get_method
 
-PRESETS = ("paper", "cpu", "tiny")
+PRESETS = ("paper", "cpu", "cpu_mujoco", "tiny")
+#: presets sized for the 1000-step tasks only (refused on :data:`CLASSIC_TASKS`)
+LONG_EPISODE_PRESETS = ("cpu_mujoco",)
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 PLANNER_TYPES = ("auto", "rs", "cem")
 CLASSIC_TASKS = ("cartpole", "pendulum")
@@ -189,6 +192,28 @@ def validate_config(cfg: Mapping) -> None:
     _require(p["num_envs"] <= p["episodes_per_iteration"],
              f"protocol.num_envs ({p['num_envs']}) must not exceed protocol.episodes_per_iteration "
              f"({p['episodes_per_iteration']})")
+    if p["first_iteration_episodes"] is not None:
+        _positive_int(cfg, "protocol", "first_iteration_episodes")
+        _require(p["num_envs"] <= p["first_iteration_episodes"], f"protocol.num_envs ({p['num_envs']}) must not "
+                 f"exceed protocol.first_iteration_episodes ({p['first_iteration_episodes']})")
+    if p["patience"] is not None:
+        _positive_int(cfg, "protocol", "patience")
+        _require(float(p["valid_fraction"]) > 0, f"protocol.patience={p['patience']} stops on the held-out loss, "
+                 f"but protocol.valid_fraction={p['valid_fraction']} holds nothing out: set it > 0 or patience=null")
+        first = p["first_iteration_episodes"] or p["episodes_per_iteration"]
+        _require(int(float(p["valid_fraction"]) * first) >= 1, f"protocol.patience needs a held-out episode at "
+                 f"every fit, but iteration 0 collects {first} episode(s) and protocol.valid_fraction="
+                 f"{p['valid_fraction']} holds out floor({p['valid_fraction']} x {first}) = 0: collect at least "
+                 f"{math.ceil(1 / float(p['valid_fraction']))} in iteration 0 (protocol.first_iteration_episodes) "
+                 "or raise valid_fraction")
+    evals = p["eval_iterations"]
+    _require(evals is None or (isinstance(evals, (list, tuple)) and all(
+        isinstance(i, int) and not isinstance(i, bool) and 0 <= i < p["iterations"] for i in evals)),
+        f"protocol.eval_iterations must be null or a list of iterations in [0, {p['iterations']}), got {evals!r}")
+    _require(not (cfg["preset"] in LONG_EPISODE_PRESETS and cfg["task"] in CLASSIC_TASKS),
+             f"preset {cfg['preset']!r} is sized for the 1000-step tasks, not {cfg['task']!r}; on "
+             f"{' / '.join(CLASSIC_TASKS)} use preset=cpu (valid presets there: "
+             f"{', '.join(x for x in PRESETS if x not in LONG_EPISODE_PRESETS)})")
     _require(float(p["lr"]) > 0, f"protocol.lr must be > 0, got {p['lr']!r}")
     from torchrl_cadm.training.fit import BATCH_UNITS
     spec = get_method(cfg["method"])
@@ -250,6 +275,18 @@ def validate_config(cfg: Mapping) -> None:
         spec.validate(cfg)
 
 
+def episodes_in_iteration(protocol: Mapping, it: int) -> int:
+    """Episodes model-based iteration ``it`` collects: ``first_iteration_episodes`` (when set) in iteration 0,
+    ``episodes_per_iteration`` otherwise.
+
+    Example:
+        >>> episodes_in_iteration({"episodes_per_iteration": 4, "first_iteration_episodes": 10}, 0)
+        10
+    """
+    first = protocol.get("first_iteration_episodes")
+    return int(first) if it == 0 and first is not None else int(protocol["episodes_per_iteration"])
+
+
 def episode_length(cfg: Mapping) -> int:
     """The episode length of a resolved config: ``protocol.max_episode_steps`` or the task's own."""
     from torchrl_cadm.envs.task import episode_steps
@@ -260,7 +297,8 @@ def episode_length(cfg: Mapping) -> int:
 #: keys renamed since runs were first saved: ``{old dotted key: new dotted key}``
 RENAMED_KEYS = {"planner.candidates": "planner.num_candidates"}
 #: keys added since runs were first saved, with the value the code used before the key existed
-ADDED_KEYS = {"protocol.fit_precision": "fp32", "planner.precision": "fp32"}
+ADDED_KEYS = {"protocol.fit_precision": "fp32", "planner.precision": "fp32", "protocol.first_iteration_episodes": None,
+              "protocol.patience": None, "protocol.eval_iterations": None}
 
 
 def upgrade_config(saved: Mapping) -> dict:
@@ -268,8 +306,8 @@ def upgrade_config(saved: Mapping) -> dict:
     :data:`ADDED_KEYS` filled with the value that version used (a PPO config is returned unchanged).
 
     Example:
-        >>> upgrade_config({"planner": {"candidates": 100}, "protocol": {}})
-        {'planner': {'num_candidates': 100, 'precision': 'fp32'}, 'protocol': {'fit_precision': 'fp32'}}
+        >>> upgrade_config({"planner": {"candidates": 100}, "protocol": {}})["planner"]
+        {'num_candidates': 100, 'precision': 'fp32'}
     """
     cfg = copy.deepcopy(dict(saved))
     if not isinstance(cfg.get("planner"), Mapping):
@@ -310,9 +348,18 @@ def paper_departures(cfg: Mapping) -> list[str]:
             if group == "planner" and key == "compile":
                 continue  # speed only: the same planner
             if _norm(value) != _norm(ref):
-                out.append(f"{group}.{key}={value} (paper: {'the task default' if ref is None else ref})")
+                paper_text = ("the task default" if key == "max_episode_steps" else "null") if ref is None else ref
+                out.append(f"{group}.{key}={value} (paper: {paper_text})")
     return out
 
+
+_NO_EARLY_STOP = ("data-2: no early stopping: every one of protocol.epochs runs (the originals stop when a rolling "
+                  "average of the held-out loss rises; inert for CaDM, and learning_to_adapt also stops at the last "
+                  "epoch)")
+_EARLY_STOP = ("data-2: early stopping on the held-out episodes: a fit stops once the held-out loss has not improved "
+               "for protocol.patience={patience} epochs (protocol.epochs the cap) and keeps the parameters of its "
+               "best epoch (the originals stop when a rolling average of the held-out loss rises, which is inert for "
+               "CaDM, and keep the last epoch's)")
 
 #: Differences of every method's model fitting from its original code that no config value expresses
 #: (``"<docs/fidelity.md id>: <what differs>"``); each method adds its own (``MethodSpec.fixed_departures``).
@@ -320,15 +367,14 @@ COMMON_FIT_DEPARTURES = (
     "data-1: held out: 10% of whole episodes, redrawn over the whole buffer at every fit (CaDM / PETS code: 10% of "
     "rows / transitions, at most 5000, redrawn at every fit; learning_to_adapt: 10% of each new batch's paths, "
     "kept across iterations)",
-    "data-2: no early stopping: every one of protocol.epochs runs (the originals stop when a rolling average of "
-    "the held-out loss rises; inert for CaDM, and learning_to_adapt also stops at the last epoch)",
+    _NO_EARLY_STOP,
     "data-4: every stored step is a transition, the last step of each episode included (the originals pair "
     "consecutive stored observations, so the last step of every path, for CartPole the failing one, is never a "
     "target)",
 )
 
 
-def structural_departures(method: str) -> list[str]:
+def structural_departures(method: str, patience: int | None = None) -> list[str]:
     """What differs between ``preset=paper`` and ``method``'s original code that no config value can express.
 
     :func:`paper_departures` lists a config's values that differ from the ``paper`` preset (``[]`` for the
@@ -337,11 +383,17 @@ def structural_departures(method: str) -> list[str]:
     each prefixed by its row id in ``docs/fidelity.md``. The other deliberate departures (envs, planners,
     models) are rows of ``docs/fidelity.md`` too and hold for every preset.
 
+    Args:
+        method: a registered method name.
+        patience: the run's ``protocol.patience`` (``None``: no early stopping), which words the ``data-2`` row.
+
     Example:
         >>> [d.split(":")[0] for d in structural_departures("cadm_vanilla")]
         ['data-1', 'data-2', 'data-4', 'loss-1']
     """
-    return [*COMMON_FIT_DEPARTURES, *get_method(method).fixed_departures]
+    common = [d if d != _NO_EARLY_STOP or patience is None else _EARLY_STOP.format(patience=patience)
+              for d in COMMON_FIT_DEPARTURES]
+    return [*common, *get_method(method).fixed_departures]
 
 
 def _norm(value):

@@ -46,8 +46,9 @@ import torch
 from torchrl_cadm.metadata import command_line
 from torchrl_cadm.training import checkpoint as ckpt
 from torchrl_cadm.training import run_dir as rd
-from torchrl_cadm.training.config import episode_length, paper_departures, resolve_config, structural_departures
-from torchrl_cadm.training.report import format_table, iteration_record, iteration_scalars, summarize_run
+from torchrl_cadm.training.config import (episode_length, episodes_in_iteration, paper_departures, resolve_config,
+                                          structural_departures)
+from torchrl_cadm.training.report import format_table, iteration_record, iteration_scalars, run_totals, summarize_run
 from torchrl_cadm.training.resume import recipe_of, resume_config
 from torchrl_cadm.training.run_kind import RunKind
 
@@ -162,7 +163,7 @@ class ModelBasedKind(RunKind):
                 "seed": cfg["seed"], "preset": cfg["preset"]}
 
     def fixed_fields(self, cfg: Mapping) -> dict:
-        return {"structural_departures": structural_departures(cfg["method"])}
+        return {"structural_departures": structural_departures(cfg["method"], cfg["protocol"]["patience"])}
 
 
 #: the model-based recipes' kind of run
@@ -281,6 +282,12 @@ class Run:
         """The episode length of a model-based config (``protocol.max_episode_steps`` or the task's)."""
         return episode_length(self.cfg)
 
+    @property
+    def buffer_capacity(self) -> int:
+        """Transitions a model-based run stores at most: every episode of every iteration, at full length."""
+        p = self.cfg["protocol"]
+        return sum(episodes_in_iteration(p, it) for it in range(p["iterations"])) * self.episode_length + 1
+
     def save_config(self) -> None:
         """Write ``config.yaml`` and print the protocol note (the paper's protocol, or what departs from it)."""
         rd.save_config(self.run_dir, self.cfg)
@@ -360,9 +367,11 @@ class Run:
 
     def eval_due(self, it: int) -> bool:
         """Whether model-based iteration ``it`` evaluates: ``protocol.eval_episodes_per_corner > 0`` and ``it`` is
-        a multiple of ``protocol.eval_every`` or the last iteration."""
+        the last iteration, one of ``protocol.eval_iterations`` or, when that is ``None``, a multiple of
+        ``protocol.eval_every``."""
         p = self.cfg["protocol"]
-        return p["eval_episodes_per_corner"] > 0 and (it % p["eval_every"] == 0 or it == p["iterations"] - 1)
+        listed = it % p["eval_every"] == 0 if p["eval_iterations"] is None else it in p["eval_iterations"]
+        return p["eval_episodes_per_corner"] > 0 and (listed or it == p["iterations"] - 1)
 
     def step_callback(self, label: str, total: int) -> Callable[[int], None] | None:
         """A per-step callback for the progress bar (see :meth:`Progress.step_callback`)."""
@@ -403,16 +412,17 @@ class Run:
 
     def end_iteration(self, it: int, *, random_actions: bool, frames: int, collect_returns: torch.Tensor, fit,
                       evaluation: dict | None, modules: Mapping[str, torch.nn.Module],
-                      optimizer: torch.optim.Optimizer, buffer, extra: Mapping | None = None) -> dict:
-        """A model-based iteration's record (returns, fit losses, evaluation, phase times) and scalars, then
-        :meth:`commit`.
+                      optimizer: torch.optim.Optimizer, buffer, extra: Mapping | None = None,
+                      collected_physics: Sequence[Mapping] | None = None) -> dict:
+        """A model-based iteration's record (returns, fit losses, evaluation, phase times, the collected episodes'
+        physics) and scalars, then :meth:`commit`.
 
         Returns:
             the record.
         """
         times = {**self._phase_times, "iteration": time.time() - self._iteration_start}
         record = iteration_record(it, random_actions=random_actions, frames=frames, collect_returns=collect_returns,
-                                  fit=fit, evaluation=evaluation, time_s=times)
+                                  fit=fit, evaluation=evaluation, time_s=times, collected_physics=collected_physics)
         ev_text = " ".join(f"{r}={v['mean']:.1f}" for r, v in (evaluation or {}).items())
         self.commit(record, iteration=it, modules=modules, optimizer=optimizer, buffer=buffer, extra=extra,
                     scalars=iteration_scalars(record, fit),
@@ -436,7 +446,7 @@ class Run:
         return {"metadata": meta, "status": self.status, **self.identity,
                 "paper_protocol": not self.departures, "protocol_departures": self.departures,
                 **self.kind.fixed_fields(self.cfg), "config": self.cfg, **self._results_fields(),
-                "iterations": self.history, "summary": summarize_run(self.history)}
+                **run_totals(self.history), "iterations": self.history, "summary": summarize_run(self.history)}
 
     def write_results(self, *, curve: bool = False) -> dict:
         """Write ``results.json`` (and, with ``curve``, the learning curve of the evaluated records)."""

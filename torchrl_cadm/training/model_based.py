@@ -3,13 +3,16 @@
 A recipe composes its method (the modules, loss, planner and policy of ``build``), the optimizer, the replay
 buffer and the collection env, then hands them to :func:`iterate`. Each iteration:
 
-1. collects ``protocol.episodes_per_iteration`` whole episodes from the collection env with a TorchRL
-   ``Collector`` (:func:`~torchrl_cadm.training.collection.collect`; iteration 0 with random actions when
-   ``protocol.random_first_iteration``), numbers their trajectories apart from the earlier ones, and adds them to the
-   replay buffer;
-2. fits the loss on the whole buffer (:func:`~torchrl_cadm.training.fit.fit_model`);
-3. every ``protocol.eval_every`` iterations (and after the last), evaluates the policy on the corners of the
-   evaluation regimes with a fixed seed (:func:`~torchrl_cadm.training.evaluate.evaluate`);
+1. collects ``protocol.episodes_per_iteration`` whole episodes (iteration 0: ``protocol.first_iteration_episodes``
+   when set) from the collection env with a TorchRL ``Collector``
+   (:func:`~torchrl_cadm.training.collection.collect`; iteration 0 with random actions when
+   ``protocol.random_first_iteration``), records their physics, numbers their trajectories apart from the earlier
+   ones, and adds them to the replay buffer;
+2. fits the loss on the whole buffer (:func:`~torchrl_cadm.training.fit.fit_model`; with ``protocol.patience``,
+   stopping at the held-out minimum);
+3. after the iterations :meth:`~torchrl_cadm.training.harness.Run.eval_due` names (``protocol.eval_iterations``,
+   or every ``protocol.eval_every``-th; the last always), evaluates the policy on the corners of the evaluation
+   regimes with a fixed seed (:func:`~torchrl_cadm.training.evaluate.evaluate`);
 4. logs, checkpoints and writes ``results.json`` (:meth:`~torchrl_cadm.training.harness.Run.end_iteration`).
 
 After a resume it continues with the iteration after the checkpoint's.
@@ -19,7 +22,8 @@ from __future__ import annotations
 
 from torchrl_cadm.envs import get_task
 from torchrl_cadm.methods import MethodParts
-from torchrl_cadm.training.collection import collect, prepare_env, renumber_trajectories
+from torchrl_cadm.training.collection import collect, episode_physics, prepare_env, renumber_trajectories
+from torchrl_cadm.training.config import episodes_in_iteration
 from torchrl_cadm.training.evaluate import evaluate, make_eval_env
 from torchrl_cadm.training.fit import fit_model
 from torchrl_cadm.training.harness import Run
@@ -54,17 +58,18 @@ def iterate(run: Run, parts: MethodParts, *, train_env, buffer, optimizer) -> No
     for it in run.iterations(p["iterations"]):
         random_actions = it == 0 and bool(p["random_first_iteration"])
         with run.phase("collect", f"collect ({'random' if random_actions else 'planner'})"):
-            data, returns = collect(train_env, None if random_actions else parts.policy, p["episodes_per_iteration"],
+            data, returns = collect(train_env, None if random_actions else parts.policy, episodes_in_iteration(p, it),
                                     seed=cfg["seed"] * 100_003 + it, exclude_keys=parts.exclude_keys)
+            physics = episode_physics(data)
             data, next_traj = renumber_trajectories(data, next_traj)
             buffer.extend(data)
         with run.phase("fit"):
             fit = fit_model(parts.loss, buffer, epochs=p["epochs"], batch_size=p["batch_size"], optimizer=optimizer,
                             valid_fraction=float(p["valid_fraction"]), segment_length=m["future_length"],
-                            batch_unit=p["batch_unit"], precision=p["fit_precision"])
+                            batch_unit=p["batch_unit"], precision=p["fit_precision"], patience=p["patience"])
         with run.phase("eval"):
             evaluation = (evaluate(eval_env, layout, parts.policy, seed=p["eval_seed"], max_steps=steps,
                                    on_step=run.step_callback("eval", steps)) if run.eval_due(it) else None)
         run.end_iteration(it, random_actions=random_actions, frames=len(buffer), collect_returns=returns, fit=fit,
                           evaluation=evaluation, modules=parts.modules, optimizer=optimizer, buffer=buffer,
-                          extra={"next_traj_id": next_traj})
+                          extra={"next_traj_id": next_traj}, collected_physics=physics)

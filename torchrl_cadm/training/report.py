@@ -64,7 +64,8 @@ def _stats(values) -> dict:
 
 
 def iteration_record(iteration: int, *, random_actions: bool, frames: int, collect_returns, fit,
-                     evaluation: Mapping | None, time_s: Mapping[str, float]) -> dict:
+                     evaluation: Mapping | None, time_s: Mapping[str, float],
+                     collected_physics: Sequence[Mapping] | None = None) -> dict:
     """The ``results.json`` record of one model-based iteration.
 
     Args:
@@ -75,6 +76,8 @@ def iteration_record(iteration: int, *, random_actions: bool, frames: int, colle
         fit: its :class:`~torchrl_cadm.training.fit.FitResult`.
         evaluation: :func:`~torchrl_cadm.training.evaluate.evaluate`'s result, or ``None``.
         time_s: seconds per phase.
+        collected_physics: the physics of each collected episode
+            (:func:`~torchrl_cadm.training.collection.episode_physics`), recorded when given.
 
     Example:
         >>> import torch
@@ -84,9 +87,47 @@ def iteration_record(iteration: int, *, random_actions: bool, frames: int, colle
         >>> r["collect_return"]
         {'mean': 2.0, 'std': 1.0, 'returns': [1.0, 3.0]}
     """
-    return {"iteration": iteration, "random_actions": random_actions, "frames": frames,
-            "collect_return": _stats(collect_returns), "fit": fit.as_dict(), "eval": evaluation,
-            "time_s": dict(time_s)}
+    record = {"iteration": iteration, "random_actions": random_actions, "frames": frames,
+              "collect_return": _stats(collect_returns), "fit": fit.as_dict(), "eval": evaluation,
+              "time_s": dict(time_s)}
+    if collected_physics is not None:
+        record["collected_physics"] = list(collected_physics)
+    return record
+
+
+def physics_draws(episodes: Sequence[Mapping]) -> dict[str, int]:
+    """How often each combination of physics parameters was drawn: ``{"mass=0.75, damping=1.0": count}``, most
+    frequent first (ties in order of first appearance).
+
+    Example:
+        >>> physics_draws([{"mass": 1.0}, {"mass": 2.0}, {"mass": 1.0}])
+        {'mass=1.0': 2, 'mass=2.0': 1}
+    """
+    counts: dict[str, int] = {}
+    for episode in episodes:
+        key = ", ".join(f"{name}={value}" for name, value in episode.items())
+        counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
+def run_totals(history: Sequence[Mapping]) -> dict:
+    """Run-level facts of a model-based history: seconds per phase summed over the iterations (``time_s``) and,
+    when the records hold them, how often each physics combination was collected (``physics_draws``).
+
+    Example:
+        >>> run_totals([{"time_s": {"fit": 1.0}, "collected_physics": [{"mass": 1.0}]},
+        ...             {"time_s": {"fit": 2.0}, "collected_physics": [{"mass": 1.0}]}])
+        {'time_s': {'fit': 3.0}, 'physics_draws': {'mass=1.0': 2}}
+    """
+    totals: dict[str, float] = {}
+    for record in history:
+        for phase, seconds in (record.get("time_s") or {}).items():
+            totals[phase] = round(totals.get(phase, 0.0) + float(seconds), 3)
+    out: dict = {"time_s": totals} if totals else {}
+    episodes = [e for record in history for e in record.get("collected_physics") or ()]
+    if episodes:
+        out["physics_draws"] = physics_draws(episodes)
+    return out
 
 
 def iteration_scalars(record: Mapping, fit) -> dict:

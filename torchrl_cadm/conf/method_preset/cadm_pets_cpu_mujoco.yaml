@@ -1,0 +1,4 @@
+# @package _global_
+# one particle per member
+planner:
+  particles: 5

@@ -65,3 +65,16 @@ def test_the_device_reaches_every_run_and_a_bad_one_stops_before_any(tmp_path):
     with pytest.raises(SystemExit, match="--device: device 'gpu' is not a torch device"):
         rt.main(["--device", "gpu", "--allow-dirty", "--root", str(tmp_path)])
     assert not os.listdir(tmp_path)  # nothing launched
+
+
+def test_the_runs_of_one_seed_go_before_the_next_seed(tmp_path):
+    """A lower seed's runs start first whatever their cost, so a stop mid-way leaves whole (CaDM, baseline) pairs;
+    within a seed the longer run starts first."""
+    rt = _load()
+    jobs = [rt.Job(n, str(tmp_path / n), _writer(tmp_path / n), m, seed=s)
+            for n, m, s in (("cadm-s1", "cadm_vanilla", 1), ("vanilla-s1", "vanilla_dm", 1),
+                            ("vanilla-s0", "vanilla_dm", 0), ("cadm-s0", "cadm_vanilla", 0))]
+    assert rt.run_all(jobs, workers=1) == []
+    starts = {n: json.loads((tmp_path / n / "results.json").read_text())["start"] for n in
+              ("cadm-s0", "vanilla-s0", "cadm-s1", "vanilla-s1")}
+    assert sorted(starts, key=starts.get) == ["cadm-s0", "vanilla-s0", "cadm-s1", "vanilla-s1"]

@@ -44,7 +44,8 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
 from _meta import run_metadata  # noqa: E402
-from _sections import build_tables, format_cell, legend, run_provenance, section_markdown, write_outputs  # noqa: E402
+from _sections import (build_tables, format_cell, format_difference, legend, paired_difference,  # noqa: E402
+                       run_provenance, section_markdown, write_outputs)
 
 from torchrl_cadm.training.config import RENAMED_KEYS, paper_departures, resolve_config  # noqa: E402
 from torchrl_cadm.methods import get_method  # noqa: E402
@@ -89,6 +90,16 @@ def protocol_name(run: dict) -> str:
 #: paired differences below each task: the CaDM rows against their baselines, and the oracle (the true physics as
 #: the context, our row) against Vanilla DM: how much any context could add on that task
 PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"), ("Oracle DM (ours)", "Vanilla DM"))
+#: the pairs whose returns are also shown corner by corner on the 1000-step tasks
+CORNER_PAIRS = PAIRS[:2]
+CLASSIC_TASKS = ("cartpole", "pendulum")
+#: what a protocol's part of the table says beside its rows
+PROTOCOL_NOTES = {
+    "cpu_mujoco": "PE-TS and PE-TS + CaDM have no rows under this protocol: planning 5 particles over 5 members "
+                  "costs 610 ms per step of 4 envs against 91-105 ms for the deterministic models (timing pilot, "
+                  "`benchmarks/results/cpu_mujoco_pilot.json`), so a run would take over 2 hours, beyond the "
+                  "protocol's budget of about 50 minutes (docs/recipes.md).",
+}
 
 
 def load_runs(files: list[str]) -> list[tuple[str, dict]]:
@@ -125,7 +136,7 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
     (:func:`_sections.check_section`); ``allow_dirty`` / ``allow_mixed`` accept such sections and mark them.
     A cell's ``std`` is the sample standard deviation over seeds (ddof = 1).
     """
-    groups: dict = defaultdict(lambda: {"runs": [], "values": defaultdict(dict),
+    groups: dict = defaultdict(lambda: {"runs": [], "values": defaultdict(dict), "corners": defaultdict(dict),
                                         "task_departures": defaultdict(lambda: defaultdict(set))})
     for path, run in load_runs(files):
         group = groups[protocol_name(run)]
@@ -138,6 +149,8 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
         entry = run["summary"][select]
         for regime, value in entry["returns"].items():
             group["values"][(run["task"], run["method_label"], regime)][run["seed"]] = value["mean"]
+        for corner, value in _corner_means(run, entry["iteration"]).items():
+            group["corners"][(run["task"], run["method_label"])].setdefault(corner, {})[run["seed"]] = value
     out = {}
     for protocol, group in groups.items():
         built = build_tables(protocol, group["runs"], group["values"], TABLE1, PAIRS, REGIMES,
@@ -147,7 +160,55 @@ def aggregate(files: list[str], select: str = "best", *, allow_dirty: bool = Fal
         out[protocol] = {"runs": group["runs"], "departures": sorted(departures),
                          "task_departures": {task: _split_departures(by_label)
                                              for task, by_label in sorted(group["task_departures"].items())},
-                         "paper_protocol": not departures, **built}
+                         "paper_protocol": not departures, **built,
+                         "corner_differences": _corner_differences(group["corners"])}
+    return out
+
+
+def _corner_means(run: dict, iteration: int) -> dict[str, float]:
+    """``{"<regime> <corner>": mean return}`` of ``run``'s evaluation at ``iteration``, one entry per corner."""
+    record = next((h for h in run["iterations"] if h["iteration"] == iteration), None)
+    out = {}
+    for regime, ev in ((record or {}).get("eval") or {}).items():
+        for corner in ev.get("corners", []):
+            out[f"{regime} {_corner_text(corner['corner'])}"] = corner["mean"]
+    return out
+
+
+def _corner_text(corner: dict) -> str:
+    """``"mass {0.4, 0.5}, damping 1.5"``: each parameter's set of values (a range ``0.75-1.25 (5 values)`` for more
+    than three)."""
+    def values(v):
+        flat = sorted({x for item in v for x in (item if isinstance(item, list) else [item])})
+        if len(flat) == 1:
+            return f"{flat[0]:g}"
+        if len(flat) <= 3:
+            return "{" + ", ".join(f"{x:g}" for x in flat) + "}"
+        return f"{flat[0]:g}-{flat[-1]:g} ({len(flat)} values)"
+
+    return ", ".join(f"{name} {values(v)}" for name, v in corner.items())
+
+
+def _corner_differences(corners: dict) -> dict:
+    """``{task: {"<ours> - <baseline>": {corner: {"ours", "baseline", "difference"}}}}`` for :data:`CORNER_PAIRS` on
+    the 1000-step tasks: each side's mean over seeds and the paired difference, corner by corner."""
+    import numpy as np
+
+    out: dict = {}
+    for task in sorted({t for t, _ in corners}):
+        if task in CLASSIC_TASKS:
+            continue
+        for ours, baseline in CORNER_PAIRS:
+            a, b = corners.get((task, ours)), corners.get((task, baseline))
+            if not a or not b:
+                continue
+            rows = {}
+            for corner in a:
+                if corner in b:
+                    rows[corner] = {"ours": float(np.mean(list(a[corner].values()))),
+                                    "baseline": float(np.mean(list(b[corner].values()))),
+                                    "difference": paired_difference(a[corner], b[corner])}
+            out.setdefault(task, {})[f"{ours} - {baseline}"] = rows
     return out
 
 
@@ -177,6 +238,8 @@ def _markdown_part(table: dict) -> list[str]:
         else:
             lines.append("Protocol: **not the paper's**; its departures are listed under each task (the preset's "
                          "values differ between the classic tasks and the 1000-step ones).")
+        if preset in PROTOCOL_NOTES:
+            lines += ["", PROTOCOL_NOTES[preset]]
         for task, rows in sorted(group["cells"].items()):
             head, tail = section_markdown(group["sections"][task], group["differences"].get(task), REGIMES)
             lines += ["", f"### {task}", "", *_departure_lines(group["task_departures"].get(task)), *head,
@@ -195,7 +258,20 @@ def _markdown_part(table: dict) -> list[str]:
                     cells.append(format_cell(c["mean"], c["std"], c["n"]) + paper)
                 lines.append(f"| {label} | " + " | ".join(cells) + " |")
             lines += tail
+            lines += _corner_lines(group.get("corner_differences", {}).get(task, {}))
         lines.append("")
+    return lines
+
+
+def _corner_lines(pairs: dict) -> list[str]:
+    """Per-corner tables of a task's CaDM pairs (each side's mean over seeds, the paired difference)."""
+    lines = []
+    for pair, rows in pairs.items():
+        ours, baseline = pair.split(" - ")
+        lines += ["", f"Per corner, {pair} (mean over seeds of each corner's mean return; the paired difference "
+                  "with its interval):", "", f"| corner | {baseline} | {ours} | paired difference |", "|---|---|---|---|"]
+        lines += [f"| {corner} | {r['baseline']:.1f} | {r['ours']:.1f} | {format_difference(r['difference'])} |"
+                  for corner, r in rows.items()]
     return lines
 
 

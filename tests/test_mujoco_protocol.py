@@ -105,3 +105,75 @@ def test_results_record_the_physics_of_every_collected_episode_and_the_phase_tot
     assert len({tuple(sorted(e.items())) for e in episodes}) == len(out["physics_draws"])
     for phase in ("collect", "fit", "eval"):
         assert out["time_s"][phase] == pytest.approx(sum(h["time_s"][phase] for h in out["iterations"]), abs=1e-2)
+
+
+def _corner_run(path, method, label, seed, task, corners):
+    """A completed run whose one evaluation has ``corners``: ``{regime: [(corner, mean), ...]}``."""
+    import json
+
+    from torchrl_cadm.training.config import paper_departures
+    from torchrl_cadm.training.report import summarize_run
+
+    ev = {regime: {"mean": sum(m for _, m in rows) / len(rows), "std": 0.0,
+                   "corners": [{"corner": c, "mean": m, "std": 0.0, "returns": [m]} for c, m in rows]}
+          for regime, rows in corners.items()}
+    iterations = [{"iteration": 0, "eval": ev}]
+    preset = "cpu" if task == "pendulum" else "cpu_mujoco"
+    run = {"method": method, "method_label": label, "task": task, "seed": seed, "preset": preset,
+           "status": "complete", "metadata": {"wall_time_s": 1.0, "commit": "c0ffee", "git_dirty": False},
+           "protocol_departures": paper_departures(resolve_config({"task": task, "method": method, "preset": preset})),
+           "iterations": iterations, "summary": summarize_run(iterations)}
+    path.write_text(json.dumps(run))
+
+
+def test_table1_shows_a_cadm_pair_corner_by_corner_on_the_1000_step_tasks(tmp_path):
+    """Where the context helps (the heavy corner) and where it hurts (the light one) shows beside the regime mean,
+    whose two corners cancel; a classic task gets no per-corner table."""
+    from test_recipes import _load_table1
+
+    table1 = _load_table1()
+    heavy, light = {"mass": [1.5, 1.6], "damping": [1.5]}, {"mass": [0.4], "damping": [0.4]}
+    train_corner = {"mass": [0.75, 0.85, 1.0, 1.15, 1.25], "damping": [1.0]}
+    for seed, noise in enumerate((0.0, 10.0, -5.0)):
+        base = {"train": [(train_corner, 500 + noise)], "moderate": [(heavy, 200 + noise), (light, 900 - noise)]}
+        ours = {"train": [(train_corner, 500 + noise)],
+                "moderate": [(heavy, 300 + 2 * noise), (light, 800 - 2 * noise)]}
+        _corner_run(tmp_path / f"v{seed}.json", "vanilla_dm", "Vanilla DM", seed, "halfcheetah", base)
+        _corner_run(tmp_path / f"c{seed}.json", "cadm_vanilla", "Vanilla + CaDM", seed, "halfcheetah", ours)
+        _corner_run(tmp_path / f"pv{seed}.json", "vanilla_dm", "Vanilla DM", seed, "pendulum", base)
+        _corner_run(tmp_path / f"pc{seed}.json", "cadm_vanilla", "Vanilla + CaDM", seed, "pendulum", ours)
+    out = table1.main([str(tmp_path), "--out", str(tmp_path / "t"), "--select", "final"])
+    rows = out["tables"]["cpu_mujoco"]["corner_differences"]["halfcheetah"]["Vanilla + CaDM - Vanilla DM"]
+    heavy_row = rows["moderate mass {1.5, 1.6}, damping 1.5"]
+    assert heavy_row["ours"] == pytest.approx(300 + 5 / 3 * 2) and heavy_row["baseline"] == pytest.approx(
+        200 + 5 / 3)
+    assert heavy_row["difference"]["mean"] == pytest.approx(100 + 5 / 3) and heavy_row["difference"]["low"] > 0
+    assert rows["moderate mass 0.4, damping 0.4"]["difference"]["high"] < 0
+    regime = out["tables"]["cpu_mujoco"]["differences"]["halfcheetah"]["Vanilla + CaDM - Vanilla DM"]["moderate"]
+    assert regime["mean"] == pytest.approx(0.0)  # the corners cancel in the regime mean
+    md = (tmp_path / "t.md").read_text()
+    assert "| train mass 0.75-1.25 (5 values), damping 1 |" in md
+    assert "PE-TS and PE-TS + CaDM have no rows under this protocol" in md
+    assert "corner_differences" not in out["tables"]["cpu"] or not out["tables"]["cpu"]["corner_differences"]
+
+
+def test_protocol_pilot_times_the_methods_own_fit(tmp_path):
+    """The pilot fits each method with its own batches: the steps of its epoch are its train units over its batch."""
+    import json
+    import math
+
+    from bench_loader import load_benchmark
+
+    pilot = load_benchmark("protocol_pilot")
+    out = pilot.main(["--methods", "vanilla_dm,cadm_vanilla", "--task", "pendulum", "--preset", "tiny",
+                      "--override", '{"protocol": {"batch_unit": "sample", "batch_size": 7, "max_episode_steps": 20}}',
+                      "--episodes", "10",
+                      "--envs", "2", "--steps", "2", "--out", str(tmp_path / "p.json")])
+    length = 20
+    rows = {r["method"]: r for r in out["rows"]}
+    assert all(r["fit_train_episodes"] == 9 for r in rows.values())  # 10 episodes, one held out
+    assert rows["vanilla_dm"]["fit_steps_per_epoch"] == math.ceil(9 * length / 7)  # one sample per transition
+    # CaDM: each of the M = 3 steps of a segment is a sample (fewer near an episode's end)
+    assert 2 * rows["vanilla_dm"]["fit_steps_per_epoch"] < rows["cadm_vanilla"]["fit_steps_per_epoch"] <= 3 * rows[
+        "vanilla_dm"]["fit_steps_per_epoch"]
+    assert json.loads((tmp_path / "p.json").read_text())["metadata"]["command"].startswith("python ")

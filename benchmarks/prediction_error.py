@@ -3,11 +3,14 @@
 The paper's Fig. 4b and its supplement. Per task and seed:
 
 1. random-action episodes of the training parameter set (the seed sets the env, the physics draws and the actions);
-2. every method is fit on those same transitions with ``fit_model`` (the same held-out episodes, segment batches and
-   shuffling; the model initialized from the seed) until the held-out prediction loss has not improved for
-   ``--patience`` epochs (``--max-epochs`` caps it), the parameters of the best epoch restored:
+2. every method is fit on those same transitions with ``fit_model`` (the same held-out episodes and shuffling; the
+   model initialized from the seed; each method's original batches, ``ORIGINAL_FIT``) until the held-out prediction
+   loss has not improved for ``--patience`` epochs, the parameters of the best epoch restored (``--max-epochs`` is
+   a cap far above where the fits stop, so each runs to its held-out minimum; ``converged`` says whether every fit
+   stopped before the cap):
 
-   - ``vanilla_dm``: the 4x200 forward model, no context (``CaDMLoss`` mode ``"future"``);
+   - ``vanilla_dm``: the 4x200 forward model, no context, one sample per transition in batches of 32 (``CaDMLoss``
+     mode ``"one_step"``, ``batch_unit="sample"``), as the original's ``run_pets.py``;
    - ``vanilla_cadm``: the same model with a 10-d context from the 256-128-64 encoder of the last K = 10
      transitions, future (M = 10) and backward terms, beta = 0.5 (mode ``"future_backward"``);
    - ``oracle_dm``: the same model given the true physics, normalized over the training range
@@ -15,14 +18,19 @@ The paper's Fig. 4b and its supplement. Per task and seed:
    - ``stacked_dm`` (``--stacked``): the model given the flattened, normalized history itself;
 
 3. fresh random-action episodes of each regime (``train`` = new episodes of the training set) are the test data:
-   the open-loop k-step error (k = 1, 10, 20; k = 1 is the one-step error) of the mean prediction, MSE in raw
-   observation units averaged over state dims and start transitions, context from the history at the start;
+   the open-loop k-step error (k = 1, 10, 20; k = 1 is the one-step error) of the mean prediction averaged over
+   state dims and start transitions, context from the history at the start, twice: MSE in raw observation units
+   (``k<h>``), and standardised (``std_k<h>``: each dimension's squared error divided by the variance of that
+   dimension in the training data, so no state dimension dominates by its scale);
 4. the linear-probe R^2 of each physics parameter from CaDM's context on the test data (pooled over regimes and
    per regime, fitted on 70 % of the episodes; ``benchmarks/context_analysis.py``'s probe), and from the same
    encoder at a random initialization (normalizers fitted, no training) as the floor.
 
 Reported per task: errors per method / regime / k (mean and sample std over seeds, per-seed values); the per-seed
-ratio to Vanilla DM (mean, sample std over seeds); where each context method lands between Vanilla DM (0) and the
+ratio to Vanilla DM (mean, sample std over seeds); the per-episode ratio to Vanilla DM (``episode_ratio_to_vanilla``:
+the geometric mean over a seed's test episodes of the method's error over Vanilla DM's on the same episode, so that
+every physics draw weighs the same: the raw-unit mean is dominated by the light, low-damping episodes, whose errors
+are 10-50x those of the heavy ones); where each context method lands between Vanilla DM (0) and the
 oracle (1): ``(E_vanilla - E_method) / (E_vanilla - E_oracle)`` per seed, and from the seed-mean errors
 (``of_means``); the probe R^2; fit curves, epochs run, best epoch and timings. Written: the task's entry in
 ``benchmarks/results/prediction_error.json`` (merged: other tasks' entries, e.g. from a parallel process, are kept;
@@ -30,39 +38,18 @@ rewritten after every seed with ``"complete": false`` until the last) and
 ``benchmarks/results/prediction_error_<task>.png`` (a row per k, a column per physics parameter, a line per method,
 the training range shaded; CrippledHalfCheetah's axis is which actuators are crippled).
 
-Departures from the paper's fitting: a batch holds 256 segments of M = 10 steps for every method (the ``cpu``
-preset's ``segment`` unit; the original fits CaDM on 256 one-step samples and Vanilla DM on 32), Vanilla DM uses the
-M one-step terms of each segment (mode ``"future"``), and the data are random actions only (no planner data).
+Fitting as the original's: CaDM (and Stacked DM, the oracle) on 256 one-step samples a batch, every step of a
+segment with the segment's context; Vanilla DM on 32, one per transition. Departures: the held-out minimum is kept
+(the original's stopping rule is inert, docs/fidelity.md data-2), and the data are random actions only (no planner
+data).
 
-Data size, measured with this script (AMD EPYC, AVX2, 1 torch thread; the 2 cores shared with two other long jobs,
-load average 2.8-4.2, hence the ranges): 2 epochs (``--max-epochs 2``) on 10 random-action episodes; time per epoch
-(train pass + held-out loss) and, in brackets, per train segment (every train frame starts one; 90 % of the
-episodes train):
-
-    task             data              Vanilla DM                Vanilla + CaDM            oracle
-    halfcheetah      10 x 1000 steps   2.9-3.8 s (0.32-0.42 ms)  4.9-8.0 s (0.54-0.89 ms)  2.6-4.7 s (0.28-0.52 ms)
-    halfcheetah      10 x 300 steps    0.6 s (0.24 ms)           1.6 s (0.60 ms)           0.9 s (0.31 ms)
-    ant              10 x 500 steps    1.7 s (0.38 ms)           4.0 s (0.88 ms)           1.7 s (0.39 ms)
-    slim_humanoid    10 x 500 steps    2.1 s (0.47 ms)           5.0 s (1.11 ms)           2.1 s (0.46 ms)
-    pendulum         30 x 200 steps    2.2 s (0.41 ms)           5.3 s (0.98 ms)           2.3 s (0.43 ms)
-
-Collecting took 0.25-0.45 ms per step on halfcheetah, 0.7 ms on ant, 1.7 ms on slim_humanoid; evaluating one
-method on one seed's test data (3 regimes x 10 x 1000 steps, k = 1, 10, 20) about 10-20 s (extrapolated). The
-defaults (``DEFAULTS``) keep the slowest fit, Vanilla + CaDM at the epoch cap, within about 10 min (train
-segments x epochs x time per segment):
-
-    task                  train episodes  max epochs  Vanilla + CaDM at the cap            Vanilla DM / oracle
-    halfcheetah           40 x 1000       20          36,000 x 20 x 0.54-0.89 ms: 6.5-11 min  3.4-6.2 min
-    crippled_halfcheetah  40 x 1000       20          as halfcheetah (not measured)         as halfcheetah
-    ant                   30 x 1000       24          27,000 x 24 x 0.88 ms: 9.5 min        4.2 min
-    slim_humanoid         30 x 1000       18          27,000 x 18 x 1.11 ms: 9.0 min        3.8 min
-    pendulum              100 x 200       30          18,000 x 30 x 0.98 ms: 8.8 min        3.9 min
-
-with ``--patience 5`` (a fit stops earlier once its held-out loss stalls), 10 test episodes of the full length per
-regime and seed, K = M = 10, batches of 256 segments, Adam 1e-3. One task (3 methods x 3 seeds) then takes at most
-about 1 h 15 min here (halfcheetah at the slow end of the measured range; ant and slim_humanoid about 55 min at
-the cap); ``--stacked`` adds about as much as the oracle. Each seed rewrites the task's entry, so a run cut short
-keeps its finished seeds.
+Cost (AMD EPYC, AVX2, 1 torch thread, two processes side by side; one epoch on 36 train episodes of HalfCheetah
+with these batches, ``benchmarks/results/cpu_mujoco_pilot.json``): Vanilla + CaDM 30.6 s (1,400 steps of 256
+samples), Vanilla DM 4.3 s (1,125 steps of 32), Stacked DM 14.3 s; the oracle's 256-sample epoch is about Stacked
+DM's. With 10-30 epochs to the held-out minimum (``--patience 5``) that is about 5-15 min for CaDM's fit and 10-25
+min a seed; Ant and SlimHumanoid rows cost up to 1.3x per row and train on 30 episodes. 10 test episodes of the full
+length per regime and seed; evaluating one method on one seed's test data takes 20-40 s (two metrics). Each seed
+rewrites the task's entry, so a run cut short keeps its finished seeds.
 
 Every finished seed is also kept on its own (``prediction_error_runs/<task>-s<seed>.json`` beside ``--out``), and a
 task's entry is rebuilt from all its seed files of the same study config that come from the same commit with a
@@ -122,14 +109,20 @@ LABELS = {"vanilla_dm": "Vanilla DM", "vanilla_cadm": "Vanilla + CaDM", "oracle_
 #: methods with a context that is not the oracle's: placed between Vanilla DM (0) and the oracle (1)
 BETWEEN = ("vanilla_cadm", "stacked_dm")
 HORIZONS = (1, 10, 20)
-#: (train episodes, max epochs) per task: one fit at most ~10 min on the slow AVX2 machines (module docstring)
-DEFAULTS = {"halfcheetah": (40, 20), "crippled_halfcheetah": (40, 20), "ant": (30, 24), "slim_humanoid": (30, 18),
-            "pendulum": (100, 30)}  # fmt: skip
+#: (train episodes, epoch cap) per task; the cap is far above where the fits stop (``--patience``)
+DEFAULTS = {"halfcheetah": (40, 100), "crippled_halfcheetah": (40, 100), "ant": (30, 100), "slim_humanoid": (30, 100),
+            "pendulum": (100, 100)}  # fmt: skip
+#: each method's original batches: (``fit_model`` batch unit, batch size): CaDM's code fits every step of a segment
+#: as a one-step sample with the segment's context, 256 a batch; ``run_pets.py`` fits Vanilla DM on 32 one-step
+#: samples, one per transition
+ORIGINAL_FIT = {"vanilla_dm": ("sample", 32), "vanilla_cadm": ("sample", 256), "oracle_dm": ("sample", 256),
+                "stacked_dm": ("sample", 256)}  # fmt: skip
 QUICK = {"train_episodes": 10, "train_steps": 60, "test_episodes": 4, "test_steps": 40, "max_epochs": 3,
          "patience": 1, "hidden": (32, 32), "encoder_hidden": (32, 16)}  # fmt: skip
-METRIC = ("open-loop k-step MSE of the mean prediction (k = 1: one-step), raw observation units, mean over state "
-          "dims and the start transitions of fresh random-action test episodes; 'train' = new episodes with "
-          "training-set physics; each model fit to its best held-out epoch (early stopping)")  # fmt: skip
+METRIC = ("open-loop k-step MSE of the mean prediction (k = 1: one-step), mean over state dims and the start "
+          "transitions of fresh random-action test episodes, in raw observation units (k<h>) and standardised by "
+          "each dimension's variance in the training data (std_k<h>); 'train' = new episodes with training-set "
+          "physics; each model fit with its original batches to its best held-out epoch (early stopping)")  # fmt: skip
 #: test-data seed of regime i for training seed s: TEST_SEED * (i + 1) + s (never a training seed)
 TEST_SEED = 10_000
 
@@ -138,7 +131,7 @@ def build(method: str, task, *, history: int = 10, hidden=(200, 200, 200, 200), 
           context_dim: int = 10, beta: float = 0.5) -> CaDMLoss:
     """The loss module (and its models) of one method."""
     if method == "vanilla_dm":
-        return CaDMLoss(CaDMWorldModel(task, hidden=hidden), mode="future")
+        return CaDMLoss(CaDMWorldModel(task, hidden=hidden), mode="one_step")
     if method == "oracle_dm":
         oracle = PhysicsContext(task)
         return CaDMLoss(CaDMWorldModel(task, context_dim=oracle.context_dim, hidden=hidden), oracle, mode="future")
@@ -184,15 +177,30 @@ def position_between(vanilla: float, oracle: float, method: float) -> float:
     return (float(vanilla) - float(method)) / gap if gap > 0 else math.nan
 
 
-def regime_errors(loss: CaDMLoss, data, regime: str, horizons=HORIZONS) -> tuple[dict, list[dict]]:
-    """``{"k<h>": mean error over the regime's start transitions}`` and one row per episode."""
-    res = episode_errors(loss.forward_model, data, loss.context_encoder, horizons=horizons, regime=regime)
-    means = {}
-    for h in horizons:
-        errors, counts = res.error[h].double(), res.count[h].double()
-        ok = counts > 0
-        means[f"k{h}"] = float((errors[ok] * counts[ok]).sum() / counts[ok].sum()) if ok.any() else math.nan
-    return means, res.rows()
+def regime_errors(loss: CaDMLoss, data, regime: str, dim_weights: torch.Tensor,
+                  horizons=HORIZONS) -> tuple[dict, list[dict]]:
+    """``{"k<h>": raw, "std_k<h>": standardised mean error over the regime's start transitions}`` and one row per
+    episode (``error_k<h>``, ``error_std_k<h>``)."""
+    means, rows = {}, None
+    for prefix, weights in (("", None), ("std_", dim_weights)):
+        res = episode_errors(loss.forward_model, data, loss.context_encoder, horizons=horizons, regime=regime,
+                             dim_weights=weights)  # fmt: skip
+        for h in horizons:
+            errors, counts = res.error[h].double(), res.count[h].double()
+            ok = counts > 0
+            means[f"{prefix}k{h}"] = float((errors[ok] * counts[ok]).sum() / counts[ok].sum()) if ok.any() else math.nan
+        if rows is None:
+            rows = res.rows()
+        else:
+            for row, std_row in zip(rows, res.rows()):
+                row.update({f"error_std_k{h}": std_row[f"error_k{h}"] for h in horizons})
+    return means, rows
+
+
+def standardising_weights(train) -> torch.Tensor:
+    """``1 / var`` of each observation dimension over the training transitions (1 for a constant dimension)."""
+    var = train.get("observation").double().var(0)
+    return torch.where(var > 1e-12, 1.0 / var, torch.ones_like(var)).float()
 
 
 def probe(encoder, tests: dict, history: int, seed: int) -> dict:
@@ -220,6 +228,7 @@ def run_seed(task, seed: int, methods, cfg: dict) -> dict:
     collect_s = time.time() - t0
     sizes = {"hidden": cfg["hidden"], "encoder_hidden": cfg["encoder_hidden"], "context_dim": cfg["context_dim"],
              "history": k, "beta": cfg["beta"]}  # fmt: skip
+    weights = standardising_weights(train)
     out = {"seed": seed, "collect_s": round(collect_s, 1), "train_transitions": len(train),
            "test_transitions": {r: len(d) for r, d in tests.items()}, "errors": {}, "fits": {}, "per_episode": {},
            "probe_r2": {}}  # fmt: skip
@@ -227,7 +236,8 @@ def run_seed(task, seed: int, methods, cfg: dict) -> dict:
         torch.manual_seed(seed)
         loss = build(method, task, **sizes)
         t1 = time.time()
-        fit = fit_model(loss, train, epochs=cfg["max_epochs"], batch_size=cfg["batch_size"], lr=cfg["lr"],
+        unit, batch = cfg["fits"][method]
+        fit = fit_model(loss, train, epochs=cfg["max_epochs"], batch_size=batch, batch_unit=unit, lr=cfg["lr"],
                         valid_fraction=cfg["valid_fraction"], segment_length=cfg["segment_length"], seed=seed,
                         patience=cfg["patience"])  # fmt: skip
         fit_s = time.time() - t1
@@ -236,7 +246,7 @@ def run_seed(task, seed: int, methods, cfg: dict) -> dict:
         t2 = time.time()
         errors, rows = {}, []
         for regime, data in tests.items():
-            errors[regime], regime_rows = regime_errors(loss, data, regime)
+            errors[regime], regime_rows = regime_errors(loss, data, regime, weights)
             rows += [dict(r, seed=seed) for r in regime_rows]
         eval_s = time.time() - t2
         out["errors"][method], out["per_episode"][method] = errors, rows
@@ -246,6 +256,7 @@ def run_seed(task, seed: int, methods, cfg: dict) -> dict:
                                "num_train_segments": fit.num_train_segments,
                                "num_valid_segments": fit.num_valid_segments,
                                "num_valid_episodes": fit.num_valid_episodes, "steps_per_epoch": fit.steps_per_epoch,
+                               "batch_unit": unit, "batch_size": batch,
                                "fit_s": round(fit_s, 1), "epoch_s": round(fit_s / max(epochs, 1), 2),
                                "eval_s": round(eval_s, 1)}  # fmt: skip
         if method in BETWEEN:
@@ -265,7 +276,7 @@ def run_seed(task, seed: int, methods, cfg: dict) -> dict:
 
 def summarize(runs: list[dict], methods) -> dict:
     """Errors, ratios to Vanilla DM, positions between Vanilla DM and the oracle and probe R^2 over seeds."""
-    keys = [f"k{h}" for h in HORIZONS]
+    keys = [f"{prefix}k{h}" for prefix in ("", "std_") for h in HORIZONS]
     errors = {m: {r: {k: spread([run["errors"][m][r][k] for run in runs]) for k in keys} for r in REGIMES}
               for m in methods}  # fmt: skip
     ratio = {m: {r: {k: spread([run["errors"][m][r][k] / run["errors"]["vanilla_dm"][r][k] for run in runs])
@@ -284,11 +295,34 @@ def summarize(runs: list[dict], methods) -> dict:
                     entry["of_means"] = position_between(*(sum(e[x]) / len(e[x]) for x in ("vanilla_dm", "oracle_dm",
                                                                                               m)))  # fmt: skip
                     position[m][r][k] = entry
+    episode_ratio = {m: {r: {k: spread([episode_ratio_to_vanilla(run["per_episode"][m], run["per_episode"]["vanilla_dm"],
+                                                                 r, k) for run in runs]) for k in keys}
+                         for r in REGIMES} for m in methods if m != "vanilla_dm"}  # fmt: skip
     probes = {}
     for name, first in runs[0]["probe_r2"].items():
         probes[name] = {where: {p: spread([run["probe_r2"][name][where].get(p, math.nan) for run in runs])
                                 for p in params} for where, params in first.items()}  # fmt: skip
-    return {"errors": errors, "ratio_to_vanilla": ratio, "position": position, "probe_r2": probes}
+    converged = all(run["fits"][m]["stopped_early"] for run in runs for m in methods)
+    return {"errors": errors, "ratio_to_vanilla": ratio, "episode_ratio_to_vanilla": episode_ratio,
+            "position": position, "probe_r2": probes, "converged": converged}
+
+
+def episode_ratio_to_vanilla(rows: list[dict], vanilla_rows: list[dict], regime: str, key: str) -> float:
+    """The geometric mean over the ``regime``'s test episodes of ``error / Vanilla DM's error`` on the same episode
+    (``key`` ``"k1"`` or ``"std_k1"``, ...): every physics draw weighs the same, whatever the scale of its errors.
+
+    Example:
+        >>> rows = [{"regime": "train", "episode": 0, "error_k1": 2.0}, {"regime": "train", "episode": 1, "error_k1": 8.0}]
+        >>> base = [{"regime": "train", "episode": 0, "error_k1": 1.0}, {"regime": "train", "episode": 1, "error_k1": 16.0}]
+        >>> episode_ratio_to_vanilla(rows, base, "train", "k1")  # sqrt(2 x 0.5)
+        1.0
+    """
+    column = f"error_{key}"
+    base = {row["episode"]: row[column] for row in vanilla_rows if row["regime"] == regime}
+    logs = [math.log(row[column] / base[row["episode"]]) for row in rows
+            if row["regime"] == regime and row["episode"] in base and row[column] > 0 and base[row["episode"]] > 0
+            and math.isfinite(row[column]) and math.isfinite(base[row["episode"]])]
+    return math.exp(sum(logs) / len(logs)) if logs else math.nan
 
 
 def parameter_axis(task, name: str, rows: list[dict]):
@@ -402,7 +436,7 @@ def task_config(task, args) -> dict:
            "max_epochs": args.max_epochs or max_epochs, "patience": args.patience, "hidden": list(args.hidden),
            "encoder_hidden": list(args.encoder_hidden), "context_dim": args.context_dim,
            "history_length": args.history, "segment_length": args.history, "beta": args.beta,
-           "batch_size": args.batch_size, "batch_unit": "segment", "lr": args.lr,
+           "fits": {m: list(fit) for m, fit in ORIGINAL_FIT.items()}, "lr": args.lr,
            "valid_fraction": args.valid_fraction, "threads": args.threads, "horizons": list(HORIZONS),
            "quick": args.quick}  # fmt: skip
     if args.quick:
@@ -483,7 +517,6 @@ def main(argv=None):
     parser.add_argument("--context-dim", type=int, default=10)
     parser.add_argument("--history", type=int, default=10, help="K = M")
     parser.add_argument("--beta", type=float, default=0.5)
-    parser.add_argument("--batch-size", type=int, default=256, help="segments per batch")
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1, help="1 is fastest on a shared, loaded 2-core box")
     parser.add_argument("--quick", action="store_true", help="tiny smoke run (not a result)")

@@ -97,10 +97,16 @@ def test_position_between_vanilla_and_oracle_on_known_numbers():
     assert pe.position_between(2.0, 1.0, 0.5) == 1.5  # better than the oracle
     assert math.isnan(pe.position_between(1.0, 1.5, 1.2))  # the oracle no better: no gap to place it in
 
+    keys = [f"{p}k{h}" for p in ("", "std_") for h in pe.HORIZONS]
+
     def run(v, o, c):
-        errs = {m: {r: {f"k{h}": e for h in pe.HORIZONS} for r in pe.REGIMES}
-                for m, e in (("vanilla_dm", v), ("oracle_dm", o), ("vanilla_cadm", c))}
-        return {"errors": errs, "probe_r2": {"vanilla_cadm": {"all": {"mass": 0.5 + v / 10}}}}
+        methods = (("vanilla_dm", v), ("oracle_dm", o), ("vanilla_cadm", c))
+        errs = {m: {r: {k: e for k in keys} for r in pe.REGIMES} for m, e in methods}
+        # two test episodes per regime: the method's error on the first, half of it on the second
+        rows = {m: [{"regime": r, "episode": i, **{f"error_{k}": e / (1 + i) for k in keys}}
+                    for r in pe.REGIMES for i in (0, 1)] for m, e in methods}
+        return {"errors": errs, "probe_r2": {"vanilla_cadm": {"all": {"mass": 0.5 + v / 10}}}, "per_episode": rows,
+                "fits": {m: {"stopped_early": True} for m, _ in methods}}
 
     s = pe.summarize([run(2.0, 1.0, 1.5), run(4.0, 2.0, 2.0)], pe.METHODS)
     pos = s["position"]["vanilla_cadm"]["moderate"]["k10"]
@@ -112,6 +118,8 @@ def test_position_between_vanilla_and_oracle_on_known_numbers():
     assert ratio["std"] == pytest.approx(0.25 / math.sqrt(2))
     assert "vanilla_dm" not in s["ratio_to_vanilla"] and "oracle_dm" not in s["position"]
     assert s["probe_r2"]["vanilla_cadm"]["all"]["mass"]["mean"] == pytest.approx(0.8)
+    per_episode = s["episode_ratio_to_vanilla"]["vanilla_cadm"]["train"]["std_k1"]
+    assert per_episode["values"] == pytest.approx([0.75, 0.5]) and s["converged"] is True
     one = pe.spread([0.3])
     assert one["mean"] == 0.3 and one["std"] is None and one["n"] == 1
 
@@ -140,7 +148,7 @@ def test_quick_study_runs_end_to_end_on_pendulum(tmp_path, monkeypatch):
         assert key in entry, key
     for m in methods:
         for r in ("train", "moderate", "extreme"):
-            assert set(entry["errors"][m][r]) == {"k1", "k10", "k20"}
+            assert set(entry["errors"][m][r]) == {"k1", "k10", "k20", "std_k1", "std_k10", "std_k20"}
             assert len(entry["errors"][m][r]["k20"]["values"]) == 2 and entry["errors"][m][r]["k1"]["mean"] > 0
     assert set(entry["ratio_to_vanilla"]) == {"vanilla_cadm", "oracle_dm", "stacked_dm"}
     assert entry["ratio_to_vanilla"]["vanilla_cadm"]["train"]["k1"]["std"] is not None  # two seeds: a spread
@@ -157,7 +165,11 @@ def test_quick_study_runs_end_to_end_on_pendulum(tmp_path, monkeypatch):
     one_step = entry["errors"]["vanilla_dm"]["train"]["k1"]["mean"]
     assert result["mean_error"]["pendulum"]["vanilla_dm"]["train"] == one_step
     rows = entry["per_episode"]["oracle_dm"]
-    assert {"seed", "regime", "mass", "length", "error_k1", "error_k20"} <= set(rows[0])
+    assert {"seed", "regime", "mass", "length", "error_k1", "error_k20", "error_std_k1"} <= set(rows[0])
+    assert entry["errors"]["vanilla_dm"]["train"]["std_k1"]["mean"] != one_step  # another unit
+    assert [(f["batch_unit"], f["batch_size"]) for f in entry["fits"]["vanilla_dm"]] == [("sample", 32)] * 2
+    assert [(f["batch_unit"], f["batch_size"]) for f in entry["fits"]["vanilla_cadm"]] == [("sample", 256)] * 2
+    assert set(entry["episode_ratio_to_vanilla"]) == {"vanilla_cadm", "oracle_dm", "stacked_dm"}
     assert (tmp_path / entry["figure"]).stat().st_size > 10_000
 
 
@@ -177,3 +189,25 @@ def test_seed_records_merge_only_from_one_clean_commit():
     dirty = {**clean, "git_dirty": True}  # a dirty process keeps only its own seeds
     kept, _ = pe.mergeable_seeds([rec(0, dirty), rec(2, dirty)], dirty, methods, cfg, own={2})
     assert [r["seed"] for r in kept] == [2]
+
+
+def test_standardised_error_weighs_each_dimension_by_its_training_spread():
+    """``dim_weights`` scales each dimension's squared error before the mean over dims, at k = 1 and k > 1; with
+    ``1 / var`` a dimension of large scale no longer dominates."""
+    from torchrl_cadm.analysis.collect import collect_transitions
+    from torchrl_cadm.analysis.prediction import k_step_prediction_error
+    from torchrl_cadm.modules import CaDMWorldModel
+    from torchrl_cadm.training.fit import one_step_prediction_error
+
+    torch.manual_seed(0)
+    data = collect_transitions("pendulum", num_episodes=2, steps=8, history_length=0)
+    model = CaDMWorldModel("pendulum", hidden=(8,))
+    weights = _study().standardising_weights(data)
+    assert torch.allclose(weights, 1 / data.get("observation").double().var(0).float())
+    per_dim = one_step_prediction_error(model, data, reduction="none")
+    one, _ = k_step_prediction_error(model, data, horizon=1, dim_weights=weights)
+    assert torch.allclose(one, (per_dim * weights).mean(-1))
+    raw3, _ = k_step_prediction_error(model, data, horizon=3)
+    same3, _ = k_step_prediction_error(model, data, horizon=3, dim_weights=torch.ones_like(weights))
+    doubled3, _ = k_step_prediction_error(model, data, horizon=3, dim_weights=2 * torch.ones_like(weights))
+    assert torch.allclose(raw3, same3) and torch.allclose(doubled3, 2 * raw3)

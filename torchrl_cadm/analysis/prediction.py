@@ -38,6 +38,7 @@ def k_step_prediction_error(
     next_observation_key: NestedKey = ("next", "observation"),
     history_keys: tuple[NestedKey, ...] = HISTORY_KEYS,
     traj_key: NestedKey = TRAJ_KEY,
+    dim_weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Open-loop ``horizon``-step error of every start with ``horizon`` steps left in its episode.
 
@@ -52,6 +53,9 @@ def k_step_prediction_error(
         sample: sample probabilistic members (``horizon > 1`` only; one-step errors use the mean).
         batch_size: starts per batch.
         observation_key, action_key, next_observation_key, history_keys, traj_key: keys.
+        dim_weights: ``None``: the plain mean of the squared errors over state dims; an ``[obs_dim]`` tensor: the
+            mean of the squared errors times these weights (``1 / std**2`` of the training observations gives the
+            error in units of each dimension's spread, so no dimension dominates by its scale).
 
     Returns:
         ``(error [S], start [S])``: errors and the storage indices of their start transitions.
@@ -67,11 +71,15 @@ def k_step_prediction_error(
     data = data.reshape(-1)
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
+
+    def reduce(sq):  # [S, obs_dim] squared errors -> [S]
+        return sq.mean(-1) if dim_weights is None else (sq * dim_weights.to(sq)).mean(-1)
+
     if horizon == 1:
-        err = one_step_prediction_error(model, data, encoder, observation_key=observation_key, action_key=action_key,
-                                        next_observation_key=next_observation_key, history_keys=history_keys,
-                                        batch_size=batch_size, member=member)  # fmt: skip
-        return err, torch.arange(data.shape[0])
+        sq = one_step_prediction_error(model, data, encoder, observation_key=observation_key, action_key=action_key,
+                                       next_observation_key=next_observation_key, history_keys=history_keys,
+                                       batch_size=batch_size, member=member, reduction="none")  # fmt: skip
+        return reduce(sq.cpu()), torch.arange(data.shape[0])
     size = int(getattr(model, "ensemble_size", 1))
     if member is not None and not 0 <= member < size:
         raise ValueError(f"member must be None or in [0, {size}), got {member}")
@@ -89,7 +97,7 @@ def k_step_prediction_error(
             context = history_context(encoder, data[s].to(device), history_keys)
         pred = open_loop(model, obs[s].to(device), action[seg].to(device), context, sample=sample)[:, :, -1]
         pred = pred.mean(0) if member is None else pred[member]
-        errors.append((pred.cpu() - next_obs[seg[:, -1]]).pow(2).mean(-1))
+        errors.append(reduce((pred.cpu() - next_obs[seg[:, -1]]).pow(2)))
     return (torch.cat(errors) if errors else torch.zeros(0)), starts
 
 

@@ -212,10 +212,16 @@ def _template(root: str, pattern: str) -> str:
     return "run_dir=" + (value if _PLAIN.match(root) else "'" + value.replace("'", "\\'") + "'")
 
 
+def _sweep_dir(root: str) -> str:
+    """``hydra.sweep.dir=<root>``: hydra writes the sweep's ``multirun.yaml`` where the runs go, not where it is run."""
+    root = os.path.abspath(root)
+    return "hydra.sweep.dir=" + (root if _PLAIN.match(root) else "'" + root.replace("'", "\\'") + "'")
+
+
 def multirun(group: str, stage: int, script: str, cells: list[Cell], run_dir: str, shared: list[str],
-             launcher: str | None, extra: list[str]) -> Command:
+             launcher: str | None, extra: list[str], root: str) -> Command:
     argv = ["python", os.path.join("recipes", f"{script}.py"), "-m", *sweep_overrides([c.settings for c in cells]),
-            *shared, run_dir, *JOB_OVERRIDES]
+            *shared, run_dir, _sweep_dir(root), *JOB_OVERRIDES]
     if launcher:
         argv.append(f"hydra/launcher={launcher}")
     return Command(group, stage, [*argv, *extra], [c.name for c in cells])
@@ -255,22 +261,24 @@ def plan(args: argparse.Namespace, *, schedule_encoders: bool = True) -> dict:
         waiting = {c.needs for c in cells if selected(c)}
         todo = [c for c in encoders if c.run_dir in waiting and c.run_dir in scheduled]
         if todo:
+            encoder_root = args.encoder_root or DEFAULT_ROOTS[1]
             commands.append(multirun("encoders", 0, ENCODER_METHOD, todo,
-                                     _template(args.encoder_root or DEFAULT_ROOTS[1],
+                                     _template(encoder_root,
                                                f"{ENCODER_METHOD}-${{task}}-{args.encoder_preset}-s${{seed}}"),
-                                     [f"preset={args.encoder_preset}"], args.launcher, args.encoder_override))
+                                     [f"preset={args.encoder_preset}"], args.launcher, args.encoder_override,
+                                     encoder_root))
         todo = [c for c in cells if selected(c)]
         if todo:
             commands.append(multirun("ppo", 1 if commands else 0, "ppo", todo,
                                      _template(root, "${method}-${env.task}-f${collector.total_frames}-s${seed}"), [],
-                                     args.launcher, args.override))
+                                     args.launcher, args.override, root))
     else:
         for method in methods:
             todo = [c for c in cells if c.recipe == method and selected(c)]
             if todo:
                 commands.append(multirun(method, 0, method, todo,
                                          _template(root, f"{method}-${{task}}-{args.preset}-s${{seed}}"),
-                                         [f"preset={args.preset}"], args.launcher, args.override))
+                                         [f"preset={args.preset}"], args.launcher, args.override, root))
     return {"root": os.path.abspath(root), "cells": cells, "encoders": encoders, "commands": commands}
 
 

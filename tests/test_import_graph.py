@@ -111,3 +111,35 @@ def test_no_dynamic_imports_of_the_package():
     for path in modules().values():
         with open(path) as f:
             assert not dynamic.search(f.read()), path
+
+
+#: the layers of docs/design.md ("Which way the imports go"), lowest first; a module belongs to the layer of its
+#: longest matching name prefix, and may import only modules of its own layer or below
+LAYERS = (
+    ("torchrl_cadm", "torchrl_cadm.metadata", "torchrl_cadm.precision", "torchrl_cadm.conf"),
+    ("torchrl_cadm.envs",),
+    ("torchrl_cadm.modules", "torchrl_cadm.objectives", "torchrl_cadm.planners", "torchrl_cadm.data"),
+    ("torchrl_cadm.methods",),
+    ("torchrl_cadm.training.fit",),
+    ("torchrl_cadm.training.config",),
+    ("torchrl_cadm.training",),
+    ("torchrl_cadm.modelfree", "torchrl_cadm.analysis"),
+    ("torchrl_cadm.training.overrides", "torchrl_cadm.training.recipe_help", "torchrl_cadm.training.cli"),
+)
+
+
+def layer(module: str) -> int:
+    best, found = -1, None
+    for i, prefixes in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > best:
+                best, found = len(prefix), i
+    assert found is not None, f"{module} is in no layer of docs/design.md"
+    return found
+
+
+def test_no_module_imports_one_above_it():
+    """The layering docs/design.md states holds for every import, inside functions too."""
+    upward = [(src, dst, line) for src, dst, line in edges(modules()) if layer(dst) > layer(src)]
+    assert upward == []
+    assert layer("torchrl_cadm.training.harness") > layer("torchrl_cadm.training.config") > layer("torchrl_cadm.methods")

@@ -287,3 +287,16 @@ def test_submitit_local_run_is_preempted_requeued_and_resumes(tmp_path):
     # the job started twice (submitit's own log; the recipes silence its later messages) and the second resumed
     assert logs.count("Starting with JobEnvironment") == 2 and "resumed after iteration" in logs, logs[-4000:]
     assert "runs: 1 done, 0 failed, 0 missing" in out
+
+
+def test_grid_launch_leaves_the_sweep_file_with_the_runs(tmp_path):
+    """``--launch`` runs hydra's multirun from the repository, but its ``multirun.yaml`` goes where the runs go."""
+    root = tmp_path / "runs"
+    before = (ROOT / "multirun.yaml").exists()
+    code = subprocess.run(
+        [sys.executable, "benchmarks/grid.py", "--table", "1", "--methods", "vanilla_dm", "--tasks", "pendulum",
+         "--seeds", "0", "--preset", "tiny", "--runs-root", str(root), "--launch"],
+        cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=240)
+    assert code.returncode == 0, code.stdout[-2000:] + code.stderr[-2000:]
+    assert (root / "multirun.yaml").is_file() and (root / "vanilla_dm-pendulum-tiny-s0" / "results.json").is_file()
+    assert (ROOT / "multirun.yaml").exists() == before

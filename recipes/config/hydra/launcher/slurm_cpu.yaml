@@ -14,8 +14,9 @@ defaults:
 hydra:
   launcher:
     submitit_folder: runs/.submitit/%j
-    # preset=cpu: 0.5-4 min per run (measured, 2-core CPU); preset=paper on Pendulum: 5-7 h (estimated from
-    # measured planner calls): 8 h, and up to 3 requeues, cover both with a margin
+    # preset=cpu: 1-21 min per run (the committed runs: 71-1243 s, 2-core CPU); cpu_mujoco: about 20-50 min
+    # (docs/recipes.md); preset=paper on Pendulum: 5-7 h (estimated from measured planner calls): 8 h, and up to 3
+    # requeues, cover them with a margin
     timeout_min: 480
     max_num_timeout: 3
     signal_delay_s: 120  # USR2 this long before the time limit: submitit requeues the job

@@ -11,7 +11,7 @@ defaults:
 hydra:
   launcher:
     submitit_folder: runs/.submitit/%j
-    timeout_min: 120     # preset=cpu runs take 0.5-4 min on a 2-core CPU (measured); paper-protocol runs far longer
+    timeout_min: 120     # preset=cpu: 1-21 min a run on a 2-core CPU (committed runs); cpu_mujoco 20-50; paper far longer
     cpus_per_task: 1
     gpus_per_node: 0
     tasks_per_node: 1

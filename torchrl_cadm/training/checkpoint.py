@@ -44,6 +44,10 @@ class UnsafeCheckpointError(ValueError):
     """A checkpoint file holds objects that only a full (code-running) unpickler can rebuild."""
 
 
+class CorruptCheckpointError(ValueError):
+    """A checkpoint file cannot be read: truncated, overwritten or not a checkpoint at all."""
+
+
 def safe_state(obj, where: str = "state"):
     """``obj`` as the plain containers and tensors the ``weights_only`` loader accepts.
 
@@ -109,6 +113,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         FileNotFoundError: naming the path when there is no checkpoint.
         UnsafeCheckpointError: naming the path when the file holds anything but tensors and plain containers
             (not written by this package; opening it with a full unpickler could run code).
+        CorruptCheckpointError: naming the path when the file cannot be read as a checkpoint (e.g. truncated).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -116,11 +121,22 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as err:
+        if "WeightsUnpickler error" not in str(err):  # not a refused object: the pickle stream itself is broken
+            raise _corrupt(path, err) from None
         reason = str(err).split("WeightsUnpickler error:")[-1].strip().split(". ")[0]
         raise UnsafeCheckpointError(
             f"refusing to open {path!r}: it holds objects other than tensors and plain containers ({reason}). "
             f"torchrl_cadm never writes such checkpoints, and unpickling one can run arbitrary code; it was not "
             f"loaded") from None
+    except (RuntimeError, EOFError, OSError, ValueError) as err:
+        raise _corrupt(path, err) from None
+
+
+def _corrupt(path: str, err: BaseException) -> CorruptCheckpointError:
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0].split(". ")[0]
+    return CorruptCheckpointError(f"cannot read {path!r}: not a complete checkpoint ({first}, "
+                                  f"{os.path.getsize(path)} bytes); it was not loaded, and the run directory was left "
+                                  "as it is")
 
 
 def load_model_state(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:

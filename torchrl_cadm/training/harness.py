@@ -258,8 +258,17 @@ class Run:
                 raise ValueError(f"method={cfg['method']!r} is not this recipe's ({recipe_method}); run "
                                  f"{recipe_of(cfg)}")
         run_dir = rd.make_run_dir({**kind.identity(cfg), "run_dir": cfg["run_dir"]}, reuse=resumed)
-        run = cls(cfg, kind=kind, run_dir=run_dir, resumed=resumed, start_time=start_time, argv=argv, hooks=hooks,
-                  verbose=verbose)
+        checkpoint = os.path.join(run_dir, ckpt.CHECKPOINT_NAME)
+        if resumed and os.path.isfile(checkpoint):
+            ckpt.load_checkpoint(checkpoint, mmap=True)  # unreadable: refused before anything is written
+        lock = rd.RunDirectoryLock(run_dir)  # before anything in it is written; another live run: RunDirectoryInUse
+        try:
+            run = cls(cfg, kind=kind, run_dir=run_dir, resumed=resumed, start_time=start_time, argv=argv,
+                      hooks=hooks, verbose=verbose)
+        except BaseException:
+            lock.release()
+            raise
+        run._closing.callback(lock.release)
         if save_config:
             run.save_config()
         if cfg["threads"]:

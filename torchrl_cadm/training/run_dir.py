@@ -3,6 +3,7 @@
 Layout of a run directory::
 
     config.yaml         the resolved config (what ``resume=<run dir>`` reloads)
+    .lock               held by the process running the run (``RunDirectoryLock``)
     checkpoint.pt       the last completed iteration (atomic)
     logs/scalars/*.csv  TorchRL CSVLogger output (tensorboard / wandb beside it when asked for)
     results.json        metadata + per-iteration returns per regime and corner, fit losses, timing
@@ -65,6 +66,54 @@ def make_run_dir(cfg: Mapping, root: str = "runs", *, reuse: bool = False) -> st
             path = f"{base}-{n}"
 
 
+LOCK_NAME = ".lock"
+
+
+class RunDirectoryInUse(ValueError):
+    """Another live process holds the run directory (it is running or resuming the same run)."""
+
+
+class RunDirectoryLock:
+    """An exclusive lock on a run directory for the life of a run (start or resume), so that two processes never
+    write one run's checkpoint, logs and ``results.json`` at once (e.g. a requeued job beside a manual resume).
+
+    The lock is an ``flock`` on ``<run dir>/.lock``, which holds the owner's pid and start time. The kernel drops it
+    when the owner exits, however it ends (``kill -9`` included), so a lock left by a dead process never blocks.
+
+    Raises:
+        RunDirectoryInUse: naming the run directory and the process holding it.
+
+    Example:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> lock = RunDirectoryLock(d)
+        >>> lock.release()
+    """
+
+    def __init__(self, run_dir: str):
+        import fcntl
+
+        path = os.path.join(run_dir, LOCK_NAME)
+        self._file = open(path, "a+")
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._file.seek(0)
+            owner = self._file.read().strip() or "another process"
+            self._file.close()
+            raise RunDirectoryInUse(f"run directory {run_dir!r} is in use by {owner}: wait for it to end (or stop "
+                                    "it) before starting or resuming this run") from None
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(f"process {os.getpid()} (since {datetime.datetime.now().isoformat(timespec='seconds')})")
+        self._file.flush()
+
+    def release(self) -> None:
+        """Give the run directory back (the file stays; only the kernel's lock matters)."""
+        if not self._file.closed:
+            self._file.close()
+
+
 def save_config(run_dir: str, cfg: Mapping) -> None:
     """Write the resolved config as YAML (``config.yaml``)."""
     from omegaconf import OmegaConf
@@ -80,10 +129,18 @@ def load_config(run_dir: str) -> dict:
     """
     from omegaconf import OmegaConf
 
+    import yaml
+
     path = os.path.join(run_dir, CONFIG_NAME)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir!r} is not a run directory: it has no {CONFIG_NAME}")
-    return upgrade_config(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+    try:
+        loaded = OmegaConf.load(path)
+    except yaml.YAMLError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"cannot read {path!r}: not a plain YAML config ({first}); it was not used, and the run "
+                         "directory was left as it is") from None
+    return upgrade_config(OmegaConf.to_container(loaded, resolve=True))
 
 
 def temp_file(directory: str, suffix: str = "") -> tuple[int, str]:

@@ -249,3 +249,73 @@ def test_fit_model_reads_a_torchrl_replay_buffer(data):
     assert result.num_train_segments == len(data) and result.num_valid_segments == 0
     with pytest.raises(ValueError, match="empty"):
         fit_model(loss, make_replay_buffer(10), epochs=1)
+
+
+class _TrueInverse(BackwardModel):
+    """The damped system's exact inverse dynamics at one known gain: from ``(s', a)`` it predicts ``s`` exactly."""
+
+    gain, dt, damping = 1.0, 0.1, 0.5
+
+    def inverse(self, next_obs, action):
+        x_next, v_next = next_obs[..., 0], next_obs[..., 1]
+        v = (v_next - self.dt * self.gain * action[..., 0]) / (1 - self.dt * self.damping)
+        return torch.stack([x_next - self.dt * v_next, v], -1)
+
+    def normalized_output(self, state, action, context=None):
+        return self.normalized_target(self.inverse(state, action), state), None
+
+
+def test_the_backward_term_scores_predicting_s_from_s_prime():
+    """A backward model that is exact in the backward direction (s from s', a) has zero backward loss, on a system
+    whose two directions differ: fed s instead of s', the same model is far off."""
+    one_gain = damped_gain_data([1.0], episodes_per_gain=3, episode_length=12, history_length=K, seed=5)
+    enc, fwd, _ = _models()
+    exact = _TrueInverse.from_forward(fwd)
+    loss = _loss(fwd, enc, exact, fitted_on=one_gain)
+    batch = _segments(one_gain, torch.arange(0, 30, 3))
+    out = loss(batch)
+    assert float(out["mse_backward"]) < 1e-8
+    obs, action, next_obs = batch["observation"], batch["action"], batch["next", "observation"]
+    from_s = exact.normalized_target(exact.inverse(obs, action), obs)  # the wrong direction's prediction
+    assert float((from_s - exact.normalized_target(obs, next_obs)).pow(2).mean()) > 1e-2
+
+
+class _SpyLoss(torch.nn.Module):
+    """A loss that records which segment starts each member's batch holds (observation x = the start's index)."""
+
+    in_keys = ["observation", "action", ("next", "observation")]
+    sample_steps = "first"
+
+    def __init__(self, ensemble_size):
+        super().__init__()
+        self.ensemble_size = ensemble_size
+        self.weight = torch.nn.Parameter(torch.zeros(()))
+        self.seen = [[] for _ in range(ensemble_size)]
+
+    def fit_normalizers(self, data):
+        pass
+
+    def forward(self, batch):
+        from tensordict import TensorDict
+
+        if self.training:
+            starts = batch["observation"][..., 0, 0].long()  # [E, B]
+            for member in range(self.ensemble_size):
+                self.seen[member] += starts[member].tolist()
+        return TensorDict({"loss_forward": self.weight * 0 + (self.weight - 1) ** 2})
+
+
+def test_each_member_trains_on_its_own_bootstrap_of_the_train_units():
+    """With an ensemble, every member sees as many units per epoch as there are train units, drawn with replacement
+    (repeats, some left out) from the train episodes only, and no two members see the same units."""
+    data = damped_gain_data([1.0], episodes_per_gain=10, episode_length=20, history_length=K, seed=1)
+    data["observation"][:, 0] = torch.arange(data.shape[0], dtype=torch.float32)  # each step names itself
+    spy = _SpyLoss(ensemble_size=3)
+    result = fit_model(spy, data, epochs=1, batch_size=16, valid_fraction=0.1, segment_length=M, seed=0)
+    assert result.num_valid_episodes == 1 and result.num_train_units == 9 * 20
+    seen = [sorted(s) for s in spy.seen]
+    episodes = {start // 20 for member in seen for start in member}
+    assert len(episodes) == 9  # the held-out episode is never trained on
+    assert all(len(s) == result.num_train_units for s in seen)
+    assert all(len(set(s)) < len(s) for s in seen)  # repeats: a resample, not a shuffle of the same units
+    assert seen[0] != seen[1] and seen[1] != seen[2] and seen[0] != seen[2]

@@ -596,3 +596,20 @@ def test_paired_interval_keeps_its_level_on_null_data():
             hits += d["low"] > 0 or d["high"] < 0
         assert 0.05 < hits / 400 < 0.15, (n, hits)  # a 90 % interval excludes a true 0 about 10 % of the time
     assert table1.PAIRS
+
+
+def test_the_paired_interval_comes_from_the_per_seed_differences():
+    """A baseline that varies a lot by seed, and ours a steady +9-10 above it on every seed: the paired interval is
+    the differences' (narrow, excludes 0), not either side's spread over seeds (hundreds, would span 0)."""
+    _load_table1()  # puts benchmarks/ on the path
+    from _sections import paired_difference, student_t_quantile
+
+    baseline = {0: 0.0, 1: 1000.0, 2: -500.0}
+    ours = {0: 10.5, 1: 1009.0, 2: -490.5}
+    d = paired_difference(ours, baseline)
+    diffs = torch.tensor([10.5, 9.0, 9.5], dtype=torch.float64)
+    half = student_t_quantile(0.95, 2) * float(diffs.std()) / 3 ** 0.5
+    assert d["mean"] == pytest.approx(float(diffs.mean()))
+    assert (d["low"], d["high"]) == (pytest.approx(float(diffs.mean()) - half), pytest.approx(float(diffs.mean()) + half))
+    assert d["low"] > 0 and d["high"] - d["low"] < 3
+    assert paired_difference({0: 1.0, 5: 2.0}, baseline) is None  # one seed in common: nothing to pair

@@ -47,3 +47,19 @@ def train(cfg=None, **kwargs) -> dict:
 def train_ppo(cfg=None, **kwargs) -> dict:
     """``recipes/ppo.py``'s ``main(cfg, **kwargs)``."""
     return load_recipe("ppo").main(cfg, **kwargs)
+
+
+def record_builds(monkeypatch, method: str) -> list:
+    """Make ``recipes/<method>.py``'s ``build`` and ``make_env`` record their calls (and still work); returns the
+    list they append to: a check that fails before any work leaves it empty."""
+    recipe = load_recipe(method)
+    made = []
+    for name in ("build", "make_env"):
+        real = getattr(recipe, name)
+
+        def recorded(*args, _real=real, _name=name, **kwargs):
+            made.append(_name)
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(recipe, name, recorded)
+    return made

@@ -443,6 +443,11 @@ def test_cli_end_to_end_on_a_cadm_run(tiny_runs, tmp_path):
     assert all(math.isfinite(v) for v in report["contexts"]["knn_probe_r2"]["all"].values())
     assert len(report["contexts"]["pca_explained_variance_ratio"]) == 2
     assert len(report["per_episode"]) == 12 and all(math.isfinite(v) for v in _finite_numbers(report["errors"]))
+    for regime in report["regimes"]:  # a regime's one-step error is the mean of its episodes' (equal-length episodes)
+        rows = [row["error_k1"] for row in report["per_episode"] if row["regime"] == regime]
+        assert len(rows) == 4 and report["errors"][regime]["k1"] == pytest.approx(sum(rows) / 4, rel=1e-5)
+    shares = report["contexts"]["pca_explained_variance_ratio"]
+    assert shares[0] >= shares[1] >= 0 and sum(shares) <= 1 + 1e-6
     assert len(report["rollouts"]["extreme"]["error_per_step"]) == report["rollouts"]["extreme"]["horizon"]
 
 

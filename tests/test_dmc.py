@@ -155,17 +155,22 @@ def test_make_env_randomizes(name):
     env = make_env(name, regime="train", num_envs=2, seed=3)
     allowed = {p: set(task.regime_corners("train")[0][p]) for p in task.parameter_names}
     seen = {p: set() for p in task.parameter_names}
+    simulators = env.handles  # the default (fused) backend: the suite envs it steps, one per env
+    assert len(simulators) == 2
+    checked = 0
     for _ in range(6):
         td = env.reset()
         values = {p: td["physics", p].tolist() for p in task.parameter_names}
-        for i, worker in enumerate(getattr(env, "_envs", [])):  # the workers' MjModels carry those values
-            for p, v in task.get_physics(worker).items():
+        for i, simulator in enumerate(simulators):  # their MjModels carry the values the env reports
+            for p, v in task.get_physics(simulator).items():
                 assert float(v) == pytest.approx(values[p][i], rel=1e-5)
+                checked += 1
         for p, vals in values.items():
             for v in vals:
                 assert any(abs(v - a) < 1e-6 for a in allowed[p]), (p, v)
                 seen[p].add(round(v, 6))
     assert all(len(s) > 1 for s in seen.values())  # the physics changes across resets
+    assert checked == 6 * 2 * len(task.parameter_names)
     env.close()
 
 

@@ -312,4 +312,7 @@ def test_env_speed_benchmark_smoke(tmp_path):
     for key in ("steps_per_s", "bare_steps_per_s", "overhead", "torchrl_floor_fraction", "n1_overhead"):
         assert isinstance(row[key], float), key
     assert row["batch"] == 3 and row["torchrl_floor_fraction"] > 0
+    # one repeat: the overhead is the time ratio to the bare loop, and each us-per-step the inverse of its rate
+    assert row["overhead"] == pytest.approx(row["bare_steps_per_s"] / row["steps_per_s"] - 1, abs=2e-3)
+    assert row["us_per_env_step"]["fused_batched"] == pytest.approx(1e6 / row["steps_per_s"], rel=0.02)
     assert set(row["us_per_env_step"]) >= {"bare", "bare_batched", "torchrl_floor_batched", "fused_batched"}

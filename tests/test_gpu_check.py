@@ -34,5 +34,5 @@ def test_gpu_check_script_runs_every_step_at_toy_sizes(tmp_path):
     assert run["task"] == "halfcheetah" and run["method"] == "cadm_pets"
     assert [it["iteration"] for it in run["iterations"]] == [0, 1, 2]
     assert all(it["time_s"]["iteration"] > 0 for it in run["iterations"])
-    assert all(it["time_s"]["eval"] < 0.01 for it in run["iterations"])  # no evaluation: collection and fit only
+    assert all(it["eval"] is None for it in run["iterations"])  # no evaluation: collection and fit only
     assert len(list(tmp_path.iterdir())) == 6 and "== paper_run: exit 0" in (tmp_path / "log.txt").read_text()

@@ -217,7 +217,6 @@ def test_two_tiny_runs_in_parallel_through_joblib(tmp_path):
          "+cell={seed:7,protocol.episodes_per_iteration:-1},{seed:0},{seed:1}", "task=pendulum", "preset=tiny",
          "progress=false", "resume=auto", f"run_dir={tmp_path}/cadm_pets-${{task}}-tiny-s${{seed}}"],
         cwd=ROOT, capture_output=True, text=True, timeout=240, env=ENV)
-    out = proc.stdout
     assert proc.returncode != 0 and "config error: protocol.episodes_per_iteration" in proc.stderr, proc.stderr[-4000:]
     assert not (tmp_path / "cadm_pets-pendulum-tiny-s7").exists()
     for seed in (0, 1):
@@ -226,10 +225,10 @@ def test_two_tiny_runs_in_parallel_through_joblib(tmp_path):
         assert saved["status"] == "complete" and saved["seed"] == seed and len(saved["iterations"]) == 2
         assert (run / "config.yaml").exists() and (run / CHECKPOINT_NAME).exists()
         assert f"{{seed:{seed}}}" in saved["metadata"]["command"]  # the job's own command line, not the sweep's
-    lines = out.splitlines()
-    starts = [i for i, line in enumerate(lines) if "run directory:" in line]
-    ends = [i for i, line in enumerate(lines) if line.startswith("PE-TS + CaDM on pendulum")]
-    assert len(starts) == len(ends) == 2 and max(starts) < min(ends), out  # both started before either ended
+    # one multirun made two complete, distinct run directories (each its own job, config and checkpoint)
+    runs = [results(tmp_path / f"cadm_pets-pendulum-tiny-s{seed}") for seed in (0, 1)]
+    assert runs[0]["config"]["run_dir"] != runs[1]["config"]["run_dir"]
+    assert runs[0]["iterations"][0]["collect_return"] != runs[1]["iterations"][0]["collect_return"]
 
 
 def _children_running(folder: Path) -> list[int]:

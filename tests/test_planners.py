@@ -373,7 +373,10 @@ def test_planner_speed_benchmark_smoke(tmp_path):
     saved = json.loads(out.read_text())
     assert saved["meta"]["command"].startswith("python ") and saved["meta"]["torch_version"]
     for r in saved["results"]:
-        assert r["ms_per_plan"] > 0 and r["rows_per_s"] > 0 and r["ratio_to_floor"] > 0 and r["speedup_vs_torchrl"] > 0
+        rows = r["envs"] * r["candidates"] * r["particles"] * r["horizon"] * r["iterations"]  # model rows of one plan
+        assert r["rows_per_s"] * r["ms_per_plan"] / 1000 == pytest.approx(rows, rel=0.02)
+        assert r["floor_ms"] < r["ms_per_plan"] and r["ratio_to_floor"] > 1  # the bare matmuls of its rows: a floor
+        assert r["floor_ms_b1"] < r["ms_per_plan_b1"] and r["floor_ms_b1"] < r["stock_ms_per_plan_b1"]
 
 
 def test_done_tracking_skipped_only_for_never_done_tasks():

@@ -6,12 +6,11 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from recipe_loader import load_recipe, train, train_ppo
+from recipe_loader import load_recipe, record_builds, train, train_ppo
 
 from torchrl_cadm.methods import method_names
 from torchrl_cadm.training import resolve_config
@@ -243,16 +242,15 @@ def test_cli_resume_refusals_exit_2_with_one_line(tmp_path):
     ({"colour": "red"}, "unknown config key 'colour'"),
     ({"resume": "/nonexistent/run"}, "is not a run directory"),
 ])
-def test_bad_config_fails_fast_with_clear_message(tmp_path, over, message):
+def test_bad_config_fails_fast_with_clear_message(tmp_path, over, message, monkeypatch):
     cfg = tiny(tmp_path)
     for key, value in over.items():
         cfg[key] = {**cfg.get(key, {}), **value} if isinstance(value, dict) else value
-    start = time.time()
+    made = record_builds(monkeypatch, "cadm_vanilla")
     with pytest.raises(ValueError) as err:
         train(cfg, verbose=False)
     assert message in str(err.value)
-    assert not (tmp_path / "run").exists()  # nothing was made
-    assert time.time() - start < 5
+    assert not (tmp_path / "run").exists() and made == []  # no run directory, env or model was made
 
 
 def test_presets_paper_protocol_values():
@@ -613,3 +611,10 @@ def test_the_paired_interval_comes_from_the_per_seed_differences():
     assert (d["low"], d["high"]) == (pytest.approx(float(diffs.mean()) - half), pytest.approx(float(diffs.mean()) + half))
     assert d["low"] > 0 and d["high"] - d["low"] < 3
     assert paired_difference({0: 1.0, 5: 2.0}, baseline) is None  # one seed in common: nothing to pair
+
+
+def test_the_build_recorder_sees_what_a_run_makes(tmp_path, monkeypatch):
+    """What the fail-fast tests rely on: a run that starts records its build and its env."""
+    made = record_builds(monkeypatch, "cadm_vanilla")
+    assert train(tiny(tmp_path, protocol={"iterations": 1}), verbose=False)["status"] == "complete"
+    assert made[:2] == ["build", "make_env"]

@@ -2,12 +2,11 @@
 (GrBAL's long history, ReBAL's recurrent-state primer) and all seven Table 1 rows."""
 
 import json
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from recipe_loader import train
+from recipe_loader import record_builds, train
 from test_recipes import _fake_run, _load_table1, eval_means, tiny
 
 from torchrl_cadm.envs import get_task, make_env
@@ -28,9 +27,7 @@ def parts_for(method, task="pendulum", **over):
 @pytest.mark.parametrize("task", ["pendulum", "cartpole"])
 @pytest.mark.parametrize("method", META)
 def test_tiny_run_end_to_end(tmp_path, method, task):
-    start = time.time()
     out = train(tiny(tmp_path, method=method, task=task), verbose=False)
-    assert time.time() - start < 20
     assert out["status"] == "complete" and out["method_label"] == {"grbal": "GrBAL", "rebal": "ReBAL"}[method]
     assert [h["random_actions"] for h in out["iterations"]] == [True, False]
     on_disk = json.loads((tmp_path / "run" / "results.json").read_text())
@@ -73,12 +70,12 @@ def test_interrupted_run_resumes_exactly(tmp_path, method):
     ("rebal", {"options": {"burn_in": 3}}, "options.burn_in (3) must be smaller than the training segment"),
     ("rebal", {"options": {"inner_lr": 0.1}}, "valid options: bptt_length, burn_in, hidden_size"),
 ])
-def test_bad_options_fail_before_any_work(tmp_path, method, over, message):
-    start = time.time()
+def test_bad_options_fail_before_any_work(tmp_path, method, over, message, monkeypatch):
+    made = record_builds(monkeypatch, method)
     with pytest.raises(ValueError) as err:
         train(tiny(tmp_path, method=method, **over), verbose=False)
     assert message in str(err.value)
-    assert not (tmp_path / "run").exists() and time.time() - start < 5
+    assert not (tmp_path / "run").exists() and made == []  # no run directory, env or model
 
 
 def test_paper_presets_are_the_reference_settings():

@@ -239,7 +239,7 @@ def test_rollout_step_shapes_and_per_env_weights(trained):
     assert (meta - nxt).abs().max() > 1e-4
 
 
-def test_adaptation_is_cached_and_refreshed(trained):
+def test_adaptation_is_cached_and_refreshed():
     model = make_model(seed=12)
     obs, act, _ = simulate(2, 2 * M, seed=13)
     ctx, _ = _packed(model, obs, act, M)

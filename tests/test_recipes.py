@@ -210,16 +210,22 @@ def test_resume_keeps_the_first_command_and_appends_each_resume(tmp_path):
     assert load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["extra"]["command"] == on_disk["command"]
 
 
-def test_cli_resume_refusals_exit_2_with_one_line(tmp_path):
+def test_cli_resume_refusals_exit_2_with_one_line(tmp_path, monkeypatch, capsys):
+    """Through each recipe's command-line entry (in process, hydra included)."""
+    from torchrl_cadm.training.cli import hydra_main
+
     run = _saved_run(tmp_path / "cv", resolve_config(tiny(tmp_path)))
-    for argv, message in ((["recipes/cadm_vanilla.py", f"resume={run}", "seed=3"],
-                           "cannot change seed (the run has 0, given 3); a resumed run may change only"),
-                          (["recipes/pets.py", f"resume={run}"],
-                           "is a cadm_vanilla run; resume it with recipes/cadm_vanilla.py")):
-        proc = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2, proc.stderr[-2000:]
-        errors = [line for line in proc.stderr.splitlines() if "config error" in line]
-        assert len(errors) == 1 and message in errors[0] and "Traceback" not in proc.stderr
+    for recipe, args, message in (("cadm_vanilla", [f"resume={run}", "seed=3"],
+                                   "cannot change seed (the run has 0, given 3); a resumed run may change only"),
+                                  ("pets", [f"resume={run}"],
+                                   "is a cadm_vanilla run; resume it with recipes/cadm_vanilla.py")):
+        monkeypatch.setattr(sys, "argv", [f"recipes/{recipe}.py", *args])
+        with pytest.raises(SystemExit) as exit_info:
+            hydra_main(recipe, str(ROOT / "recipes" / f"{recipe}.py"), load_recipe(recipe).main)()
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        errors = [line for line in err.splitlines() if "config error" in line]
+        assert len(errors) == 1 and message in errors[0] and "Traceback" not in err
 
 
 @pytest.mark.parametrize("over, message", [
@@ -325,11 +331,18 @@ def test_hydra_configs_match_the_schema_and_compose():
     ("grbal", ["options.inner_lrr=1"], "unknown option options.inner_lrr for method 'grbal'; valid options: activation,"),
     ("pets", ["options.foo=1"], "unknown option options.foo for method 'pets'; valid options: none"),
 ])
-def test_cli_names_the_valid_keys_of_an_unknown_one(recipe, args, message):
-    proc = subprocess.run([sys.executable, f"recipes/{recipe}.py", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    assert f"config error: {message}" in proc.stderr and "Traceback" not in proc.stderr
+def test_cli_names_the_valid_keys_of_an_unknown_one(recipe, args, message, monkeypatch, capsys):
+    """The recipe's command-line entry, in process: the same exit code and message as the script
+    (test_cli_reports_bad_value_without_traceback runs a script for real)."""
+    from torchrl_cadm.training.cli import hydra_main
+
+    monkeypatch.setattr(sys, "argv", [f"recipes/{recipe}.py", *args])
+    entry = hydra_main(recipe, str(ROOT / "recipes" / f"{recipe}.py"), load_recipe(recipe).main)
+    with pytest.raises(SystemExit) as exit_info:
+        entry()
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"config error: {message}" in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize("task, hidden", [("ant", [200, 200, 200, 200]), ("pendulum", [64, 64, 64])])

@@ -4,6 +4,7 @@ seed gives the same returns, and bad config values fail before any work."""
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -109,20 +110,26 @@ def test_ctrl_c_saves_and_resume_continues_exactly(tmp_path):
                                                                        full["iterations"]]
 
 
-def test_killed_process_resumes_from_last_checkpoint(tmp_path):
+def test_killed_process_resumes_from_last_checkpoint_as_if_never_stopped(tmp_path):
+    """``kill -9`` right after the first checkpoint, then ``resume=``: the same evaluation returns, collected returns
+    and fit losses as a run that was never stopped."""
     run = tmp_path / "killed"
     cfg = tiny(tmp_path, "killed")
-    code = ("import os, sys; sys.path.insert(0, 'tests'); from recipe_loader import train; "
-            f"train({cfg!r}, verbose=False, hooks=[lambda r: os._exit(9)])")
+    code = ("import os, signal, sys; sys.path.insert(0, 'tests'); from recipe_loader import train; "
+            f"train({cfg!r}, verbose=False, hooks=[lambda r: os.kill(os.getpid(), signal.SIGKILL)])")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert proc.returncode == 9, proc.stderr[-2000:]
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     assert load_checkpoint(run / CHECKPOINT_NAME)["iteration"] == 0
     assert json.loads((run / "results.json").read_text())["status"] == "running"  # it never finished
     assert not list(run.glob(".tmp-*"))  # no half-written files left behind
     resumed = train({"resume": str(run), "progress": False}, verbose=False)
     assert [h["iteration"] for h in resumed["iterations"]] == [0, 1]
     assert load_checkpoint(run / CHECKPOINT_NAME)["iteration"] == 1
+    full = train(tiny(tmp_path, "full"), verbose=False)
+    assert eval_means(resumed) == eval_means(full)
+    for key in ("collect_return", "fit"):  # compared as JSON: the held-out loss is nan (none held out) on both
+        assert json.dumps([h[key] for h in resumed["iterations"]]) == json.dumps([h[key] for h in full["iterations"]])
 
 
 def test_resume_may_extend_iterations_but_not_change_the_method(tmp_path):

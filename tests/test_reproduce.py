@@ -68,11 +68,16 @@ def rerun_until(train_fn, run: dict, run_dir: Path, stop) -> dict:
     return out
 
 
-def test_model_based_run_reproduces_its_first_iterations(tmp_path):
-    """Vanilla DM on CartPole (cpu preset, seed 0), iterations 0 and 1: collection, fit and evaluation."""
-    run = committed_run("table1_runs/vanilla_dm-cartpole-cpu-s0.json")
-    out = rerun_until(train, run, tmp_path / "run", lambda record: record["iteration"] >= 1)
-    assert_prefix_equal(out["iterations"], run["iterations"], 2)
+@pytest.mark.parametrize("name, iterations", [
+    ("vanilla_dm-cartpole-cpu-s0", 1),  # the forward model, one-step fit, random shooting
+    ("cadm_vanilla-cartpole-cpu-s0", 2),  # the context encoder, the backward model, the planner's per-env context
+])
+def test_model_based_run_reproduces_its_first_iterations(tmp_path, name, iterations):
+    """A committed cpu-preset run, its first iterations: collection, fit and evaluation. (No committed run with the
+    CEM planner is short enough to rerun here: every CEM run is a 1000-step MuJoCo one.)"""
+    run = committed_run(f"table1_runs/{name}.json")
+    out = rerun_until(train, run, tmp_path / "run", lambda record: record["iteration"] >= iterations - 1)
+    assert_prefix_equal(out["iterations"], run["iterations"], iterations)
 
 
 def test_ppo_run_reproduces_its_first_updates(tmp_path):

@@ -112,3 +112,30 @@ def damped_gain_data(
         batch_size=[n_ep, T],
     )
     return data.reshape(-1)
+
+
+def damped_gain_episode(policy, gains: Sequence[float], *, steps: int = 40, history_length: int = 5,
+                        dt: float = 0.1, damping: float = 0.5, seed: int = 0) -> torch.Tensor:
+    """Closed loop on the damped system: one episode per gain, all stepped together, ``policy`` choosing each action
+    from a tensordict with the contract's keys (observation, the history of the last ``history_length`` transitions,
+    the true gain under ``("physics", "gain")`` for an oracle). Returns the ``[len(gains)]`` returns of
+    :meth:`DampedGainTask.reward` (``-|x'|``: drive the mass to 0 and keep it there)."""
+    gen = torch.Generator().manual_seed(seed)
+    g = torch.as_tensor(gains, dtype=torch.float32)
+    b, k = g.numel(), history_length
+    state = torch.randn(b, 2, generator=gen) * torch.tensor([1.0, 0.3])
+    deltas, actions, mask = torch.zeros(b, k, 2), torch.zeros(b, k, 1), torch.zeros(b, k, dtype=torch.bool)
+    total = torch.zeros(b)
+    for _ in range(steps):
+        td = TensorDict({"observation": state, ("history", "observation_delta"): deltas, ("history", "action"): actions,
+                         ("history", "mask"): mask, ("physics", "gain"): g}, [b])
+        with torch.no_grad():
+            action = policy(td)["action"].clamp(-1.0, 1.0)
+        v_next = state[:, 1] + dt * (-damping * state[:, 1] + g * action[:, 0])
+        next_state = torch.stack([state[:, 0] + dt * v_next, v_next], -1)
+        total += DampedGainTask().reward(state, action, next_state)
+        deltas = torch.cat([deltas[:, 1:], (next_state - state).unsqueeze(1)], 1)
+        actions = torch.cat([actions[:, 1:], action.unsqueeze(1)], 1)
+        mask = torch.cat([mask[:, 1:], torch.ones(b, 1, dtype=torch.bool)], 1)
+        state = next_state
+    return total

@@ -13,6 +13,7 @@ from torchrl_cadm.planners import (
     CEMPlanner,
     DynamicsModelEnv,
     ICEMPlanner,
+    MPPIPlanner,
     RandomShootingPlanner,
     imagined_returns,
     member_context,
@@ -100,11 +101,11 @@ def test_actions_stay_in_asymmetric_bounds(make):
     assert torch.all(action[:, 0] > 0.0) and torch.all(action[:, 1] < 1.0)  # in the thirds next to (high, low)
 
 
-@pytest.mark.parametrize("cls", [CEMPlanner, ICEMPlanner, RandomShootingPlanner])
+@pytest.mark.parametrize("cls", [CEMPlanner, ICEMPlanner, MPPIPlanner, RandomShootingPlanner])
 def test_same_seed_same_actions(cls):
     env = DynamicsModelEnv(LinearModel(2, ensemble_size=2, member_offset=0.1), PointMass(2, target=0.5))
     kwargs = dict(planning_horizon=4, num_candidates=50, num_particles=4)
-    if cls is not RandomShootingPlanner:
+    if cls in (CEMPlanner, ICEMPlanner):
         kwargs["top_k"] = 5
     td = start_td(torch.randn(3, 2, generator=torch.Generator().manual_seed(1)))
     a = cls(env, seed=3, **kwargs)(td.clone())["action"]
@@ -113,7 +114,7 @@ def test_same_seed_same_actions(cls):
     assert torch.equal(a, b) and not torch.equal(a, c)
 
 
-@pytest.mark.parametrize("cls", [CEMPlanner, RandomShootingPlanner])
+@pytest.mark.parametrize("cls", [CEMPlanner, MPPIPlanner, RandomShootingPlanner])
 def test_env_alone_equals_its_row_of_the_batch(cls):
     model = LinearModel(2, ensemble_size=2, context_dim=2, dt=0.5, member_offset=0.05)
     env = DynamicsModelEnv(model, PointMass(2, target=0.2, action_cost=0.1))
@@ -176,14 +177,16 @@ def revealing_inputs(b, e, per_member=True):
     return obs, (ctx if per_member else ctx[:, 0, :1])
 
 
-@pytest.mark.parametrize("cls", [CEMPlanner, ICEMPlanner, RandomShootingPlanner])
+@pytest.mark.parametrize("cls", [CEMPlanner, ICEMPlanner, MPPIPlanner, RandomShootingPlanner])
 def test_particle_member_context_and_env_context_pairing_every_iteration(cls):
     b, e, p, h, iters = 3, 5, 20, 4, 5
     model = RevealingModel(e)
     env = DynamicsModelEnv(model, MemberReward(), per_member_context=True)
     kwargs = dict(planning_horizon=h, num_candidates=30, num_particles=p, seed=0)
     if cls is not RandomShootingPlanner:
-        kwargs.update(top_k=5, optim_steps=iters)
+        kwargs.update(optim_steps=iters)
+    if cls in (CEMPlanner, ICEMPlanner):
+        kwargs.update(top_k=5)
     obs, ctx = revealing_inputs(b, e)
     cls(env, **kwargs)(start_td(obs, ctx))
     n_calls = h * (iters if cls is not RandomShootingPlanner else 1)
@@ -412,3 +415,62 @@ def test_context_encoder_then_planner_in_a_sequential():
     again = CEMPlanner(env, planning_horizon=4, num_candidates=16, top_k=4, num_particles=4, seed=0)
     torch.manual_seed(5)
     torch.testing.assert_close(TensorDictSequential(encoder, again)(td.clone())["action"], out["action"])
+
+
+# --------------------------------------------------------------------------- MPPI
+def test_mppi_finds_the_lq_optimum():
+    horizon, dt, cost, target = 3, 0.5, 0.1, 0.4
+    env = DynamicsModelEnv(LinearModel(1, dt=dt), PointMass(1, target=target, action_cost=cost))
+    planner = MPPIPlanner(env, planning_horizon=horizon, optim_steps=8, num_candidates=500, temperature=0.1,
+                          noise_std=0.3, seed=0)
+    starts = torch.tensor([[0.0], [0.8], [0.2]])
+    action = planner(start_td(starts))["action"]
+    expected = torch.stack([lq_optimum(s.item(), target, dt, cost, horizon)[0] for s in starts[:, 0]])
+    torch.testing.assert_close(action[:, 0], expected, atol=0.06, rtol=0)
+
+
+def test_mppi_weights_are_a_softmax_of_the_standardised_returns():
+    env = DynamicsModelEnv(LinearModel(1), PointMass(1))
+    returns = torch.tensor([[0.0, 1.0, 2.0, 3.0], [10.0, 10.0, 10.0, 40.0]])
+    w = MPPIPlanner(env, temperature=0.5).weights(returns)
+    z = (returns - returns.mean(1, keepdim=True)) / returns.std(1, keepdim=True, unbiased=False)
+    torch.testing.assert_close(w, torch.softmax(2 * z, 1))
+    assert torch.allclose(w.sum(1), torch.ones(2)) and w[1, :3].allclose(w[1, :1].expand(3))
+    raw = MPPIPlanner(env, temperature=10.0, normalize_returns=False).weights(returns)
+    torch.testing.assert_close(raw, torch.softmax(returns / 10.0, 1))
+    assert MPPIPlanner(env, temperature=1e-4).weights(returns).argmax(1).tolist() == [3, 3]  # cold: the best one
+
+
+def test_mppi_smoothing_filters_the_noise_along_the_horizon():
+    env = DynamicsModelEnv(LinearModel(1), PointMass(1))
+    white = MPPIPlanner(env, planning_horizon=30, seed=0)._noise((4, 500, 30, 1))
+    smooth = MPPIPlanner(env, planning_horizon=30, smoothing=0.8, seed=0)._noise((4, 500, 30, 1))
+
+    def lag1(x):
+        return float(torch.corrcoef(torch.stack([x[..., 1:, 0].reshape(-1), x[..., :-1, 0].reshape(-1)]))[0, 1])
+
+    assert abs(lag1(white)) < 0.05 and lag1(smooth) > 0.7  # eps_t = 0.8 eps_{t-1} + 0.2 z_t: correlation ~0.8
+
+
+def test_mppi_warm_start_shifts_and_resets_per_env():
+    env = DynamicsModelEnv(LinearModel(1, dt=0.5), PointMass(1, target=0.4))
+    planner = MPPIPlanner(env, planning_horizon=4, num_candidates=50, seed=0)
+    obs = torch.tensor([[0.0], [0.1], [-0.2]])
+    planner(start_td(obs))
+    plan = planner.last_plan
+    torch.testing.assert_close(planner._prev_plan[:, :-1], plan[:, 1:])
+    assert torch.all(planner._prev_plan[:, -1] == 0) and plan[:, 1:].abs().sum() > 0
+    start = torch.tensor([True, False, False])
+    init = planner._initial_plan(3, start, obs)
+    assert torch.all(init[0] == 0) and torch.equal(init[1:], planner._prev_plan[1:])
+    planner.reset()
+    assert torch.all(planner._initial_plan(3, None, obs) == 0)
+
+
+def test_mppi_bad_arguments_name_what_is_wrong():
+    env = DynamicsModelEnv(LinearModel(1), PointMass(1))
+    for kwargs in ({"temperature": 0}, {"noise_std": -1}, {"smoothing": 1.0}, {"optim_steps": 0}):
+        with pytest.raises(ValueError, match="need temperature > 0"):
+            MPPIPlanner(env, **kwargs)
+    with pytest.raises(ValueError, match="continuous actions"):
+        MPPIPlanner(DynamicsModelEnv(LinearModel(1, discrete=True), PointMass(1, discrete=True)))

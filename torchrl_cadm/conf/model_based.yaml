@@ -49,13 +49,17 @@ model:
   probabilistic: false
 
 planner:
-  type: ${cadm.per_task:rs,cem}           # rs | cem | auto (rs on the classic tasks, cem elsewhere)
+  type: ${cadm.per_task:rs,cem}           # rs | cem | mppi | auto (rs on the classic tasks, cem elsewhere)
   num_candidates: ${cadm.per_task:1000,200}
   horizon: 30
   particles: 1
   elites: 50                    # cem
   cem_iterations: 5             # cem
   alpha: 0.1                    # cem smoothing
+  mppi_iterations: 1            # mppi: updates per real step (the warm start carries the plan over)
+  temperature: 0.5              # mppi: softmax temperature on the standardised returns
+  noise_std: 0.5                # mppi: exploration noise, normalised action units
+  smoothing: 0.0                # mppi: noise filter eps_t = b eps_{t-1} + (1 - b) z_t (0: white noise)
   compile: false                # true: torch.compile the imagined trajectory (speed only)
   precision: fp32               # fp32 | bf16 | tf32 (CUDA): matmuls of the imagined steps
 

@@ -8,12 +8,12 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torch import nn
 
-from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv, RandomShootingPlanner
+from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv, MPPIPlanner, RandomShootingPlanner
 
 
 def build_planner(world_model: nn.Module, task, planner_cfg: Mapping, *, per_member_context: bool = False,
                   device: str | torch.device = "cpu") -> nn.Module:
-    """The planner of ``planner_cfg`` (``type`` ``"rs"`` or ``"cem"``) over ``world_model`` and ``task``.
+    """The planner of ``planner_cfg`` (``type`` ``"rs"``, ``"cem"`` or ``"mppi"``) over ``world_model`` and ``task``.
 
     Args:
         world_model: a model with the planners' plain-tensor API.
@@ -31,7 +31,10 @@ def build_planner(world_model: nn.Module, task, planner_cfg: Mapping, *, per_mem
     if planner_cfg["type"] == "cem":
         return CEMPlanner(env, optim_steps=planner_cfg["cem_iterations"], top_k=planner_cfg["elites"],
                           alpha=planner_cfg["alpha"], **common)
-    raise ValueError(f"unknown planner type {planner_cfg['type']!r}; valid types: rs, cem")
+    if planner_cfg["type"] == "mppi":
+        return MPPIPlanner(env, optim_steps=planner_cfg["mppi_iterations"], temperature=planner_cfg["temperature"],
+                           noise_std=planner_cfg["noise_std"], smoothing=planner_cfg["smoothing"], **common)
+    raise ValueError(f"unknown planner type {planner_cfg['type']!r}; valid types: rs, cem, mppi")
 
 
 def make_policy(encoder: nn.Module | None, planner: nn.Module) -> nn.Module:

@@ -42,7 +42,7 @@ PRESETS = ("paper", "cpu", "cpu_mujoco", "tiny")
 #: presets sized for the 1000-step tasks only (refused on :data:`CLASSIC_TASKS`)
 LONG_EPISODE_PRESETS = ("cpu_mujoco",)
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
-PLANNER_TYPES = ("auto", "rs", "cem")
+PLANNER_TYPES = ("auto", "rs", "cem", "mppi")
 CLASSIC_TASKS = ("cartpole", "pendulum")
 
 GROUPS = ("protocol", "model", "planner", "options")
@@ -243,8 +243,12 @@ def validate_config(cfg: Mapping) -> None:
                                    f"({length} steps)")
     _require(pl["type"] in PLANNER_TYPES, f"unknown planner.type {pl['type']!r}; valid types: "
                                           f"{', '.join(PLANNER_TYPES)}")
-    _require(not (pl["type"] == "cem" and task.discrete), f"planner.type 'cem' needs continuous actions; "
-                                                         f"{task.name} is discrete: use 'rs'")
+    _require(not (pl["type"] in ("cem", "mppi") and task.discrete), f"planner.type {pl['type']!r} needs continuous "
+                                                                   f"actions; {task.name} is discrete: use 'rs'")
+    _positive_int(cfg, "planner", "mppi_iterations")
+    _require(float(pl["temperature"]) > 0 and float(pl["noise_std"]) > 0 and 0.0 <= float(pl["smoothing"]) < 1.0,
+             f"need planner.temperature > 0, planner.noise_std > 0 and planner.smoothing in [0, 1); got "
+             f"{pl['temperature']!r}, {pl['noise_std']!r}, {pl['smoothing']!r}")
     for key in ("num_candidates", "horizon", "particles", "cem_iterations"):
         _positive_int(cfg, "planner", key)
     _positive_int(cfg, "planner", "elites")
@@ -298,7 +302,8 @@ def episode_length(cfg: Mapping) -> int:
 RENAMED_KEYS = {"planner.candidates": "planner.num_candidates"}
 #: keys added since runs were first saved, with the value the code used before the key existed
 ADDED_KEYS = {"protocol.fit_precision": "fp32", "planner.precision": "fp32", "protocol.first_iteration_episodes": None,
-              "protocol.patience": None, "protocol.eval_iterations": None}
+              "protocol.patience": None, "protocol.eval_iterations": None, "planner.mppi_iterations": 1,
+              "planner.temperature": 0.5, "planner.noise_std": 0.5, "planner.smoothing": 0.0}
 
 
 def upgrade_config(saved: Mapping) -> dict:
@@ -306,8 +311,9 @@ def upgrade_config(saved: Mapping) -> dict:
     :data:`ADDED_KEYS` filled with the value that version used (a PPO config is returned unchanged).
 
     Example:
-        >>> upgrade_config({"planner": {"candidates": 100}, "protocol": {}})["planner"]
-        {'num_candidates': 100, 'precision': 'fp32'}
+        >>> upgraded = upgrade_config({"planner": {"candidates": 100}, "protocol": {}})
+        >>> upgraded["planner"]["num_candidates"], upgraded["planner"]["precision"], upgraded["protocol"]["patience"]
+        (100, 'fp32', None)
     """
     cfg = copy.deepcopy(dict(saved))
     if not isinstance(cfg.get("planner"), Mapping):
@@ -331,6 +337,11 @@ def check_device(device: str) -> None:
         raise ValueError(f"device {device!r} asked for but CUDA is not available here; use device=cpu")
 
 
+#: the planner keys only one planner type reads
+CEM_KEYS = ("elites", "cem_iterations", "alpha")
+MPPI_KEYS = ("mppi_iterations", "temperature", "noise_std", "smoothing")
+
+
 def paper_departures(cfg: Mapping) -> list[str]:
     """The ``group.key`` values of ``cfg`` that differ from the ``paper`` preset (for the run's output).
 
@@ -343,8 +354,10 @@ def paper_departures(cfg: Mapping) -> list[str]:
     for group in ("protocol", "model", "planner", "options"):
         for key, value in (cfg.get(group) or {}).items():
             ref = (paper.get(group) or {}).get(key)
-            if group == "planner" and key in ("elites", "cem_iterations", "alpha") and cfg["planner"]["type"] == "rs":
-                continue  # unused by random shooting
+            if group == "planner" and key in CEM_KEYS and cfg["planner"]["type"] != "cem":
+                continue  # unused by random shooting and MPPI
+            if group == "planner" and key in MPPI_KEYS and cfg["planner"]["type"] != "mppi":
+                continue  # unused by random shooting and CEM
             if group == "planner" and key == "compile":
                 continue  # speed only: the same planner
             if _norm(value) != _norm(ref):

@@ -1,4 +1,5 @@
-"""Planner speed: our batched CEM vs TorchRL's stock ``CEMPlanner`` and vs the compute floor.
+"""Planner speed: our batched CEM (or MPPI) vs TorchRL's stock ``CEMPlanner`` (``MPPIPlanner``) and vs the
+compute floor.
 
 Model: HalfCheetah-sized ``CaDMWorldModel`` (18-d obs, 6-d action, 4x200 Swish, 10-d context).
 Configs (paper settings):
@@ -16,7 +17,10 @@ variants: times are medians over rounds, ratios the medians of the per-round rat
 ``CEMPlanner(compile=True)`` (its compile time reported apart). ``--precisions fp32 bf16`` (or ``tf32`` on CUDA)
 times our planner at each precision in the same rounds (``precision_ms_per_plan``, ``precision_speedup``: fp32 time
 over that precision's, paired per round) and reports how far each precision's imagined returns of the same
-candidates are from fp32's. One JSON line per config on stdout; ``--out`` writes them with run metadata.
+candidates are from fp32's. ``--planner mppi`` times our :class:`~torchrl_cadm.planners.MPPIPlanner` (``--iterations``
+updates of ``--candidates`` sequences: the same model rows as CEM) against TorchRL's ``MPPIPlanner`` at equal work
+(its top-k weighting over ``--elites`` candidates, with a value network that returns zeros so that it adds nothing
+but its call). One JSON line per config on stdout; ``--out`` writes them with run metadata.
 
 Usage::
 
@@ -25,6 +29,7 @@ Usage::
     python benchmarks/planner_speed.py --device cuda
     python benchmarks/planner_speed.py --compile            # + CEMPlanner(compile=True)
     python benchmarks/planner_speed.py --precisions fp32 bf16 --no-stock --out benchmarks/results/planner_precision.json
+    python benchmarks/planner_speed.py --planner mppi --out benchmarks/results/planner_speed_mppi.json
 """
 
 from __future__ import annotations
@@ -43,10 +48,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _meta import run_metadata  # noqa: E402
 
 from torchrl.modules.planners import CEMPlanner as StockCEMPlanner  # noqa: E402
+from torchrl.modules.planners import MPPIPlanner as StockMPPIPlanner  # noqa: E402
 
 from torchrl_cadm.envs import get_task  # noqa: E402
 from torchrl_cadm.modules import CaDMWorldModel  # noqa: E402
-from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv  # noqa: E402
+from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv, MPPIPlanner  # noqa: E402
 from torchrl_cadm.planners.rollout import member_context, particle_layout  # noqa: E402
 from torchrl_cadm.precision import PRECISIONS, precision_context  # noqa: E402
 
@@ -114,6 +120,32 @@ def floor_fn(model, b, n, p, horizon, iters, device, gen):
     return run
 
 
+def make_ours(env, args, p, **kwargs):
+    """Our planner of ``--planner`` at the benchmark's sizes (no warm start: every plan does the same work)."""
+    common = dict(planning_horizon=args.horizon, optim_steps=args.iterations, num_candidates=args.candidates,
+                  num_particles=p, warm_start=False, seed=0, **kwargs)
+    if args.planner == "mppi":
+        return MPPIPlanner(env, **common)
+    return CEMPlanner(env, top_k=args.elites, **common)
+
+
+def make_stock(env, args, device, particles: int = 1):
+    """TorchRL's planner of ``--planner``, over the same rows (particles ride in a feature dim of the observation,
+    so the value is one per candidate, not per particle)."""
+    if args.planner == "cem":
+        return StockCEMPlanner(env, planning_horizon=args.horizon, optim_steps=args.iterations,
+                               num_candidates=args.candidates, top_k=args.elites)
+    from tensordict.nn import TensorDictModule
+    from torchrl.objectives.value import TDLambdaEstimator
+
+    lead = -2 if particles > 1 else -1
+    zero_value = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:lead], 1, device=obs.device),
+                                  in_keys=["observation"], out_keys=["state_value"])
+    advantage = TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=zero_value)
+    return StockMPPIPlanner(env, advantage, temperature=1.0, planning_horizon=args.horizon,
+                            optim_steps=args.iterations, num_candidates=args.candidates, top_k=args.elites).to(device)
+
+
 def bench_config(name, spec, args, device):
     task = get_task("halfcheetah")
     e, p = spec["ensemble_size"], spec["particles"]
@@ -125,29 +157,25 @@ def bench_config(name, spec, args, device):
     b, n, h, iters, k = args.envs, args.candidates, args.horizon, args.iterations, args.elites
     gen = torch.Generator().manual_seed(0)
     env = DynamicsModelEnv(model, task, per_member_context=per_member, device=device)
-    planner = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k, num_particles=p,
-                         warm_start=False, seed=0)
+    planner = make_ours(env, args, p)
     td = start_td(b, task.obs_dim, ctx_shape, device, gen=gen)
     floor = floor_fn(model, b, n, p, h, iters, device, gen)
     fns = {"ours": lambda: planner(td.clone()), "floor": floor}
     compiled = None
     if args.compile:
-        compiled = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k,
-                              num_particles=p, warm_start=False, seed=0, compile=True)
+        compiled = make_ours(env, args, p, compile=True)
         fns["compiled"] = lambda: compiled(td.clone())
     by_precision = {}
     for precision in args.precisions:
         if precision != "fp32":
-            by_precision[precision] = CEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n,
-                                                 top_k=k, num_particles=p, warm_start=False, seed=0,
-                                                 precision=precision)
+            by_precision[precision] = make_ours(env, args, p, precision=precision)
             fns[f"ours_{precision}"] = (lambda pl: lambda: pl(td.clone()))(by_precision[precision])
     if not args.no_stock:
         # stock CEM at B=1 (its usual use), with ours and the floor at B=1 for the same work
         td1 = td[:1].clone()
         stock_env = DynamicsModelEnv(model, task, per_member_context=per_member, device=device,
                                      num_particles=None if p == 1 else p)
-        stock = StockCEMPlanner(stock_env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=k)
+        stock = make_stock(stock_env, args, device, p)
         std1 = start_td(1, task.obs_dim, ctx_shape, device, particles=None if p == 1 else p, gen=gen)
         std1["context"] = td1["context"]
         fns["stock_b1"] = lambda: torch_no_grad(stock, std1.clone())
@@ -169,6 +197,7 @@ def bench_config(name, spec, args, device):
     rows = b * n * p * h * iters
     out = {
         "config": name,
+        "planner": args.planner,
         "device": str(device),
         "envs": b, "candidates": n, "particles": p, "ensemble_size": e, "horizon": h, "iterations": iters,
         "elites": k, "context_dim": CONTEXT_DIM, "hidden": list(args.hidden), "threads": torch.get_num_threads(),
@@ -233,6 +262,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    parser.add_argument("--planner", default="cem", choices=("cem", "mppi"), help="whose planners to time")
     parser.add_argument("--envs", type=int, default=10)
     parser.add_argument("--candidates", type=int, default=200)
     parser.add_argument("--horizon", type=int, default=30)
@@ -242,7 +272,7 @@ def main(argv=None):
     parser.add_argument("--hidden", type=int, nargs="+", default=[200] * 4, help="model hidden widths")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--quick", action="store_true", help="50 candidates, 10 elites, 3 repeats")
-    parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's stock CEMPlanner")
+    parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's stock planner")
     parser.add_argument("--precisions", nargs="+", default=["fp32"], choices=list(PRECISIONS),
                         help="also time our planner at these precisions (fp32 is always the reference)")
     parser.add_argument("--compile", action="store_true",

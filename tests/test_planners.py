@@ -361,7 +361,8 @@ def test_planner_as_collector_policy():
     assert (batch["next", "observation"][first_steps] - 0.4).abs().max() < 0.05
 
 
-def test_planner_speed_benchmark_smoke(tmp_path):
+@pytest.mark.parametrize("planner", ["cem", "mppi"])
+def test_planner_speed_benchmark_smoke(tmp_path, planner):
     import json
     import pathlib
     import sys
@@ -371,8 +372,9 @@ def test_planner_speed_benchmark_smoke(tmp_path):
 
     out = tmp_path / "speed.json"
     results = planner_speed.main(["--envs", "2", "--candidates", "8", "--elites", "2", "--horizon", "2",
-                                  "--iterations", "1", "--repeats", "1", "--hidden", "8", "--out", str(out)])
-    assert [r["config"] for r in results] == ["vanilla_cadm", "pets_cadm"]
+                                  "--iterations", "1", "--repeats", "1", "--hidden", "8", "--out", str(out),
+                                  "--planner", planner, "--threads", "1"])
+    assert [(r["config"], r["planner"]) for r in results] == [("vanilla_cadm", planner), ("pets_cadm", planner)]
     saved = json.loads(out.read_text())
     assert saved["meta"]["command"].startswith("python ") and saved["meta"]["torch_version"]
     for r in saved["results"]:
@@ -474,3 +476,18 @@ def test_mppi_bad_arguments_name_what_is_wrong():
             MPPIPlanner(env, **kwargs)
     with pytest.raises(ValueError, match="continuous actions"):
         MPPIPlanner(DynamicsModelEnv(LinearModel(1, discrete=True), PointMass(1, discrete=True)))
+
+
+def test_build_planner_makes_the_configured_mppi():
+    from torchrl_cadm.envs import get_task
+    from torchrl_cadm.methods import build_planner
+    from torchrl_cadm.modules import CaDMWorldModel
+    from torchrl_cadm.training import resolve_config
+
+    cfg = resolve_config({"task": "halfcheetah", "method": "vanilla_dm", "preset": "cpu",
+                          "planner": {"type": "mppi", "temperature": 0.2, "smoothing": 0.3, "mppi_iterations": 2}})
+    task = get_task("halfcheetah")
+    planner = build_planner(CaDMWorldModel(task, hidden=(8,)), task, cfg["planner"])
+    assert isinstance(planner, MPPIPlanner)
+    assert (planner.temperature, planner.smoothing, planner.optim_steps, planner.noise_std) == (0.2, 0.3, 2, 0.5)
+    assert (planner.num_candidates, planner.planning_horizon) == (100, 15)

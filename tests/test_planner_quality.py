@@ -1,0 +1,29 @@
+"""benchmarks/planner_quality.py: each planner spends the budget it is given, and the summary is the seeds' mean."""
+
+import json
+
+import pytest
+from bench_loader import load_benchmark
+from recipe_loader import train
+
+
+def test_planner_quality_spends_each_budget_and_summarizes_the_seeds(tmp_path):
+    run = tmp_path / "run"
+    train({"task": "pendulum", "method": "cadm_vanilla", "preset": "tiny", "progress": False, "threads": 1,
+           "logger": "none", "run_dir": str(run), "protocol": {"iterations": 1, "eval_episodes_per_corner": 0}},
+          verbose=False)
+    quality = load_benchmark("planner_quality")
+    out = quality.main(["--tasks", "pendulum", "--run-dirs", f"pendulum={run}", "--budgets", "60", "240",
+                        "--horizon", "3", "--steps", "10", "--seeds", "0", "1", "--out", str(tmp_path / "q.json")])
+    rows = out["rows"]
+    assert {(r["planner"], r["budget"]) for r in rows} == {(p, b) for p in quality.PLANNERS for b in (60, 240)}
+    for r in rows:
+        if r["planner"] in ("rs", "mppi"):
+            assert r["rows_per_decision"] == r["budget"]  # budget / horizon candidates, every one a full horizon
+        else:
+            assert 0.85 * r["budget"] <= r["rows_per_decision"] <= 1.15 * r["budget"], r
+    cell = next(s for s in out["summary"] if (s["planner"], s["budget"], s["regime"]) == ("cem", 240, "train"))
+    values = [r["returns"]["train"]["mean"] for r in rows if (r["planner"], r["budget"]) == ("cem", 240)]
+    assert cell["n"] == 2 and cell["mean"] == pytest.approx(sum(values) / 2)
+    saved = json.loads((tmp_path / "q.json").read_text())
+    assert saved["metadata"]["command"].startswith("python ") and (tmp_path / "q.png").stat().st_size > 10_000

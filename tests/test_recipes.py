@@ -217,22 +217,16 @@ def test_resume_keeps_the_first_command_and_appends_each_resume(tmp_path):
     assert load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["extra"]["command"] == on_disk["command"]
 
 
-def test_cli_resume_refusals_exit_2_with_one_line(tmp_path, monkeypatch, capsys):
-    """Through each recipe's command-line entry (in process, hydra included)."""
-    from torchrl_cadm.training.cli import hydra_main
-
+def test_cli_resume_refusals_exit_2_with_one_line(tmp_path):
     run = _saved_run(tmp_path / "cv", resolve_config(tiny(tmp_path)))
-    for recipe, args, message in (("cadm_vanilla", [f"resume={run}", "seed=3"],
-                                   "cannot change seed (the run has 0, given 3); a resumed run may change only"),
-                                  ("pets", [f"resume={run}"],
-                                   "is a cadm_vanilla run; resume it with recipes/cadm_vanilla.py")):
-        monkeypatch.setattr(sys, "argv", [f"recipes/{recipe}.py", *args])
-        with pytest.raises(SystemExit) as exit_info:
-            hydra_main(recipe, str(ROOT / "recipes" / f"{recipe}.py"), load_recipe(recipe).main)()
-        assert exit_info.value.code == 2
-        err = capsys.readouterr().err
-        errors = [line for line in err.splitlines() if "config error" in line]
-        assert len(errors) == 1 and message in errors[0] and "Traceback" not in err
+    for argv, message in ((["recipes/cadm_vanilla.py", f"resume={run}", "seed=3"],
+                           "cannot change seed (the run has 0, given 3); a resumed run may change only"),
+                          (["recipes/pets.py", f"resume={run}"],
+                           "is a cadm_vanilla run; resume it with recipes/cadm_vanilla.py")):
+        proc = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        errors = [line for line in proc.stderr.splitlines() if "config error" in line]
+        assert len(errors) == 1 and message in errors[0] and "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize("over, message", [
@@ -334,19 +328,19 @@ def test_hydra_configs_match_the_schema_and_compose():
     ("pets", ["preset=fast"], "unknown preset 'fast'; valid presets: paper, cpu, cpu_mujoco, tiny"),
     ("pets", ["method=cadm_vanilla"], "recipes/pets.py runs method 'pets'"),
     ("ppo", ["optim.lrr=1"], "unknown config key 'optim.lrr'; valid keys in optim: anneal,"),
-    ("ppo", ["method=nope"], "unknown method 'nope'; valid methods: ppo, stacked_ppo, ppo_cadm, ppo_pc, ppo_ep"),
     ("pets", ["seed=[1"], "cannot parse the command line"),
     ("pets", ["planner.candidates=5"], "config key 'planner.candidates' is now 'planner.num_candidates'"),
     ("grbal", ["options.inner_lrr=1"], "unknown option options.inner_lrr for method 'grbal'; valid options: activation,"),
     ("pets", ["options.foo=1"], "unknown option options.foo for method 'pets'; valid options: none"),
 ])
 def test_cli_names_the_valid_keys_of_an_unknown_one(recipe, args, message, monkeypatch, capsys):
-    """The recipe's command-line entry, in process: the same exit code and message as the script
-    (test_cli_reports_bad_value_without_traceback runs a script for real)."""
+    """The recipe's command-line entry, in process: these are refused before hydra composes (so before anything
+    runs), with the exit code and message of the script (test_cli_reports_bad_value_without_traceback runs the
+    scripts for real, for errors found after hydra composes)."""
     from torchrl_cadm.training.cli import hydra_main
 
     monkeypatch.setattr(sys, "argv", [f"recipes/{recipe}.py", *args])
-    entry = hydra_main(recipe, str(ROOT / "recipes" / f"{recipe}.py"), load_recipe(recipe).main)
+    entry = hydra_main(recipe, str(ROOT / "recipes" / f"{recipe}.py"), lambda *a, **k: pytest.fail("it ran"))
     with pytest.raises(SystemExit) as exit_info:
         entry()
     assert exit_info.value.code == 2
@@ -399,11 +393,15 @@ def test_presets_are_the_preset_files():
     assert files == set(PRESETS)
 
 
-def test_cli_reports_bad_value_without_traceback():
-    proc = subprocess.run([sys.executable, "recipes/pets.py", "protocol.episodes_per_iteration=-1"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+@pytest.mark.parametrize("argv, message", [
+    (["recipes/pets.py", "protocol.episodes_per_iteration=-1"], "protocol.episodes_per_iteration must be an integer"),
+    (["recipes/ppo.py", "method=nope"], "unknown method 'nope'; valid methods: ppo, stacked_ppo, ppo_cadm, ppo_pc"),
+])
+def test_cli_reports_bad_value_without_traceback(argv, message):
+    """Values checked once hydra has composed the config: the script exits 2 with one line."""
+    proc = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
-    assert "config error: protocol.episodes_per_iteration must be an integer >= 1" in proc.stderr
+    assert f"config error: {message}" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 

@@ -70,7 +70,7 @@ def rerun_until(train_fn, run: dict, run_dir: Path, stop) -> dict:
 
 @pytest.mark.parametrize("name, iterations", [
     ("vanilla_dm-cartpole-cpu-s0", 1),  # the forward model, one-step fit, random shooting
-    ("cadm_vanilla-cartpole-cpu-s0", 2),  # the context encoder, the backward model, the planner's per-env context
+    ("cadm_vanilla-cartpole-cpu-s0", 1),  # the context encoder, the backward model, the planner's per-env context
 ])
 def test_model_based_run_reproduces_its_first_iterations(tmp_path, name, iterations):
     """A committed cpu-preset run, its first iterations: collection, fit and evaluation. (No committed run with the

@@ -294,8 +294,8 @@ def test_grid_launch_leaves_the_sweep_file_with_the_runs(tmp_path):
     before = (ROOT / "multirun.yaml").exists()
     code = subprocess.run(
         [sys.executable, "benchmarks/grid.py", "--table", "1", "--methods", "vanilla_dm", "--tasks", "pendulum",
-         "--seeds", "0", "--preset", "tiny", "--runs-root", str(root), "--launch", "--override", "protocol.iterations=1",
-         "--override", "protocol.eval_episodes_per_corner=0"],
+         "--seeds", "0", "--preset", "tiny", "--runs-root", str(root), "--launch",
+         "--override", "protocol.iterations=1", "--override", "protocol.eval_episodes_per_corner=0"],
         cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=240)
     assert code.returncode == 0, code.stdout[-2000:] + code.stderr[-2000:]
     assert (root / "multirun.yaml").is_file() and (root / "vanilla_dm-pendulum-tiny-s0" / "results.json").is_file()

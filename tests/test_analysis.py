@@ -349,6 +349,8 @@ def test_plots_save_files(tmp_path):
     fig = plots.plot_error_vs_parameter({"a": b, "empty": {"center": []}}, train_range=(0.8, 1.2),
                                         path=str(tmp_path / "e.png"))  # fmt: skip
     assert len(fig.axes[0].patches) == 1  # the shaded training range
+    plotted = [(list(line.get_xdata()), list(line.get_ydata())) for line in fig.axes[0].lines if len(line.get_xdata())]
+    assert (b["center"], b["mean"]) in plotted  # the curve is the bins' means at their centers
     plots.close(fig)
     fig = plots.plot_rollout(torch.zeros(5, 4), torch.zeros(5, 4), path=str(tmp_path / "r.png"))
     assert sum(ax.get_visible() for ax in fig.axes) == 4 and (tmp_path / "r.png").exists()

@@ -17,12 +17,15 @@ from torchrl_cadm.metadata import cpu_info
 from torchrl_cadm.training.config import upgrade_config
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+DATA = Path(__file__).resolve().parent / "data"
 TIMING_KEYS = ("time_s", "update_s")
 
 
 def committed_run(relpath: str) -> dict:
-    """The committed results file ``benchmarks/results/<relpath>``; skip unless this CPU is the one it was run on."""
-    run = json.loads((RESULTS / relpath).read_text())
+    """The committed results file ``benchmarks/results/<relpath>`` (or, for a ``reproduce/`` path, ``tests/data/``'s);
+    skip unless this CPU is the one it was run on."""
+    root = DATA if relpath.startswith("reproduce/") else RESULTS
+    run = json.loads((root / relpath).read_text())
     recorded = {k: run["metadata"].get(k) for k in ("cpu_model", "cpu_vector_extensions")}
     here = {k: cpu_info()[k] for k in recorded}
     if here != recorded:
@@ -68,14 +71,17 @@ def rerun_until(train_fn, run: dict, run_dir: Path, stop) -> dict:
     return out
 
 
-@pytest.mark.parametrize("name, iterations", [
-    ("vanilla_dm-cartpole-cpu-s0", 1),  # the forward model, one-step fit, random shooting
-    ("cadm_vanilla-cartpole-cpu-s0", 1),  # the context encoder, the backward model, the planner's per-env context
+@pytest.mark.parametrize("path, iterations", [
+    ("table1_runs/vanilla_dm-cartpole-cpu-s0.json", 1),  # the forward model, one-step fit, random shooting
+    ("table1_runs/cadm_vanilla-cartpole-cpu-s0.json", 1),  # the encoder, the backward model, per-env context
+    # CEM with the CaDM context: every committed CEM run is a 1000-step MuJoCo one, too long to rerun here, so a
+    # short Pendulum run made for this test (commit f32ed06: cpu preset, planner.type=cem, 50 candidates, 1
+    # evaluation episode per corner, 1 iteration)
+    ("reproduce/cadm_vanilla-pendulum-cem-s0.json", 1),
 ])
-def test_model_based_run_reproduces_its_first_iterations(tmp_path, name, iterations):
-    """A committed cpu-preset run, its first iterations: collection, fit and evaluation. (No committed run with the
-    CEM planner is short enough to rerun here: every CEM run is a 1000-step MuJoCo one.)"""
-    run = committed_run(f"table1_runs/{name}.json")
+def test_model_based_run_reproduces_its_first_iterations(tmp_path, path, iterations):
+    """A committed run, its first iterations: collection, fit and evaluation."""
+    run = committed_run(path)
     out = rerun_until(train, run, tmp_path / "run", lambda record: record["iteration"] >= iterations - 1)
     assert_prefix_equal(out["iterations"], run["iterations"], iterations)
 

@@ -102,6 +102,11 @@ class ShootingPlannerBase(MPCPlannerBase):
         rows = [fn((1, *shape[1:]), generator=g, device=device, **kwargs) for g in self._row_generators(shape[0])]
         return torch.cat(rows, 0)
 
+    @staticmethod
+    def _shift(seq: torch.Tensor) -> torch.Tensor:
+        """Drop the first step along the horizon (dim -2) and append zeros (a warm start for the next call)."""
+        return torch.cat([seq[..., 1:, :], torch.zeros_like(seq[..., :1, :])], -2)
+
     # ------------------------------------------------------------------ actions
     def to_action(self, u: torch.Tensor) -> torch.Tensor:
         """Map normalised actions in ``[-1, 1]`` to the task's bounds."""

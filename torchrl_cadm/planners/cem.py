@@ -87,11 +87,6 @@ class CEMPlanner(ShootingPlannerBase):
         self._prev_mean: torch.Tensor | None = None
         self._prev_elites: torch.Tensor | None = None
 
-    @staticmethod
-    def _shift(seq: torch.Tensor) -> torch.Tensor:
-        """Drop the first step along the horizon (dim -2) and append zeros."""
-        return torch.cat([seq[..., 1:, :], torch.zeros_like(seq[..., :1, :])], -2)
-
     def _initial_mean(self, b: int, episode_start, like: torch.Tensor) -> torch.Tensor:
         shape = (b, self.planning_horizon, self.action_dim)
         prev = self._prev_mean

@@ -96,11 +96,10 @@ class MPPIPlanner(ShootingPlannerBase):
         plan = self._initial_plan(b, episode_start, obs)
         for _ in range(self.optim_steps):
             eps = self._noise((b, self.num_candidates, self.planning_horizon, self.action_dim))
-            cand = torch.addcmul(plan.unsqueeze(1), eps, torch.tensor(self.noise_std, dtype=eps.dtype,
-                                                                       device=eps.device)).clamp_(-1.0, 1.0)
+            cand = eps.mul_(self.noise_std).add_(plan.unsqueeze(1)).clamp_(-1.0, 1.0)
             w = self.weights(self.returns(obs, self.to_action(cand), context))
             plan = torch.einsum("bn,bnha->bha", w, cand)
         self.last_plan = plan
         if self.warm_start:
-            self._prev_plan = torch.cat([plan[:, 1:], torch.zeros_like(plan[:, :1])], 1)
+            self._prev_plan = self._shift(plan)
         return self.to_action(plan[:, 0].clone())

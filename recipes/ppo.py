@@ -6,11 +6,12 @@ PPO + EP.
 
 PPO + CaDM also needs ``context.cadm_run_dir=<a cadm_vanilla run directory of the same task>``.
 
-Composition: the method's policy input, actor, critic, GAE and ``ClipPPOLoss`` (``build_ppo``); a TorchRL
+Composition: the method's policy input, actor, critic, GAE and ``ClipPPOLoss`` (``build_ppo``; both the loss and
+the collecting actor on plain tensors, bit-equal to TorchRL's modules: ``torchrl_cadm.modelfree.fused``); a TorchRL
 ``Collector`` over ``make_env(task, "train", num_envs)`` gives ``frames_per_batch`` frames with the current actor; the
 learning rate, the clip range and the value clip decay linearly to 0 over the run (the original's schedule);
 ``update`` scales the rewards, writes the advantages and runs ``epochs`` x ``minibatches`` PPO steps drawn without
-replacement from a ``TensorDictReplayBuffer``; every ``eval.every_frames`` frames (and at the end) the deterministic
+replacement (a replay buffer's ``SamplerWithoutReplacement`` draws); every ``eval.every_frames`` frames (and at the end) the deterministic
 policy is evaluated on the train / moderate / extreme corners. The run directory, resume, logging and checkpoints
 are the package's ``Run``. Values: torchrl_cadm/conf/model_free/model_free.yaml (composed by recipes/config/ppo.yaml; checked by
 ``torchrl_cadm.modelfree.config``).
@@ -21,7 +22,6 @@ import time
 import numpy as np
 import torch
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_cadm.envs import episode_steps, get_task, make_env
@@ -59,7 +59,8 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
             e["history_length"] = int(parts["conditioning"].history_length)
         run.save_config()
         params = parameters(parts["actor"], parts["critic"], trainable_only=True)  # a frozen encoder left out
-        optimizer = torch.optim.Adam(params, lr=float(cfg["optim"]["lr"]), eps=float(cfg["optim"]["eps"]))
+        optimizer = torch.optim.Adam(params, lr=float(cfg["optim"]["lr"]), eps=float(cfg["optim"]["eps"]),
+                                     foreach=True)  # one kernel per step for all tensors: the same values, faster
         models = {"actor": parts["actor"], "critic": parts["critic"], "reward_scaler": parts["reward_scaler"]}
         restored = run.restore(modules=models, optimizer=optimizer)
         updates, frames = run.iteration or 0, restored.get("frames", 0)
@@ -82,8 +83,6 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
             eval_env = prepare_env(eval_env, steps, transforms)
         run.close_at_end(env, eval_env)
         fpb, total = c["frames_per_batch"], c["total_frames"]
-        buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(fpb, device=cfg["device"]),
-                                        sampler=SamplerWithoutReplacement())
         lr0, clip0 = float(cfg["optim"]["lr"]), float(cfg["loss"]["clip_epsilon"])
         total_updates = max(1, -(-total // fpb))
         episode_returns = EpisodeReturns(e["num_envs"])
@@ -107,8 +106,10 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
             collector = Collector(env, parts["policy"], frames_per_batch=fpb, total_frames=total - frames,
                                   device=cfg["device"])
             run.close_at_end(collector)
+        last = time.time()
         for data in collector or ():
             t0 = time.time()
+            collect_s = t0 - last  # this batch's collection (and the last record's logging)
             frac = 1.0 - updates / total_updates if cfg["optim"]["anneal"] else 1.0
             for group in optimizer.param_groups:
                 group["lr"] = lr0 * frac
@@ -116,13 +117,13 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
             if parts["loss"].clip_value is not None:  # ClipPPOLoss copies clip_epsilon's value at construction
                 parts["loss"].clip_value.copy_(clip0 * frac)
             finished = episode_returns(data)
-            losses = update(parts, data, buffer, optimizer, cfg, params)
+            losses = update(parts, data, optimizer, cfg, params)
             collector.update_policy_weights_()
             updates += 1
             frames += data.numel()
             point = {"update": updates, "frames": frames, "episodes": len(finished),
-                     "return": float(np.mean(finished)) if finished else None, "update_s": time.time() - t0,
-                     **losses}
+                     "return": float(np.mean(finished)) if finished else None, "collect_s": collect_s,
+                     "update_s": time.time() - t0, **losses}
             train_curve.append(point)
             run.log({f"train/{k}": v for k, v in point.items() if k != "update"}, frames)
             bar.advance(data.numel(), f"train return {point['return']:.1f}" if finished else None)
@@ -131,6 +132,7 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
                 scalars = {f"eval/{regime}/return": r["mean"] for regime, r in (record["eval"] or {}).items()}
                 run.commit(record, iteration=updates, modules=models, optimizer=optimizer, extra=counters(),
                            scalars=scalars, log_step=frames)  # log, checkpoint, results, hooks
+            last = time.time()
     return run.results()
 
 

@@ -81,7 +81,6 @@ def _hidden_env(num_envs, seed, steps=8):
 def _train_hidden(method: str, frames: int = 12_800, seed: int = 0) -> float:
     """PPO on the hidden-gain task with ``method``'s policy input; returns the deterministic mean return."""
     from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     torch.manual_seed(seed)
@@ -94,11 +93,10 @@ def _train_hidden(method: str, frames: int = 12_800, seed: int = 0) -> float:
     params = parameters(parts["actor"], parts["critic"], trainable_only=True)
     opt = torch.optim.Adam(params, lr=3e-3)
     fpb = 256
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(fpb), sampler=SamplerWithoutReplacement(), batch_size=64)
     collector = Collector(env, parts["actor"], frames_per_batch=fpb, total_frames=frames,
                           auto_register_policy_transforms=False)
     for data in collector:
-        update(parts, data, rb, opt, cfg, params)
+        update(parts, data, opt, cfg, params)
         collector.update_policy_weights_()
     collector.shutdown()
     test_env = _hidden_env(64, seed + 1000)
@@ -529,9 +527,6 @@ def test_update_starts_every_batch_at_ratio_one(method):
     minibatch's probability ratio is 1 (no clipping, zero KL), over consecutive batches (the running normalizer
     and the reward scaler move between them)."""
     from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-
     from torchrl_cadm.envs import make_env
 
     torch.manual_seed(0)
@@ -546,7 +541,6 @@ def test_update_starts_every_batch_at_ratio_one(method):
             p.mul_(30.0)
     params = parameters(parts["actor"], parts["critic"], trainable_only=True)
     optimizer = torch.optim.Adam(params, lr=0.0)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(60), sampler=SamplerWithoutReplacement())
     env = make_env(task, "train", num_envs=2, seed=0, history_length=3)
     primer = getattr(parts["conditioning"], "make_tensordict_primer", None)  # PPO + PC's per-episode noise
     if primer is not None:
@@ -555,7 +549,7 @@ def test_update_starts_every_batch_at_ratio_one(method):
     scales = []
     for data in collector:
         raw = data["next", "reward"].clone()
-        out = update(parts, data, buffer, optimizer, cfg, params)
+        out = update(parts, data, optimizer, cfg, params)
         scales.append(float((raw / data["next", "reward"]).mean()))
         assert out["clip_fraction"] == 0.0 and abs(out["kl_approx"]) < 1e-5, out
         collector.update_policy_weights_()

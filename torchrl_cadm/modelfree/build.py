@@ -15,7 +15,6 @@ from collections.abc import Mapping, Sequence
 import torch
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_cadm.envs import get_task
@@ -28,6 +27,7 @@ from torchrl_cadm.modelfree.conditioning import (
     ProbabilisticContextInput,
     StackedHistoryInput,
 )
+from torchrl_cadm.modelfree.fused import FusedActor, FusedClipPPOLoss
 from torchrl_cadm.modelfree.normalization import RewardScaler
 from torchrl_cadm.modelfree.policies import make_ppo_modules
 from torchrl_cadm.modelfree.probing import EnvironmentProbeInput, ProbingPolicy
@@ -104,7 +104,8 @@ def load_cadm_encoder(run_dir: str, task_name: str | None = None, device: str | 
 
 
 def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = False) -> dict:
-    """The conditioning module, actor, critic, GAE and ClipPPOLoss of a resolved PPO config.
+    """The conditioning module, actor, critic, GAE and PPO loss (:class:`~torchrl_cadm.modelfree.fused.FusedClipPPOLoss`,
+    ``ClipPPOLoss`` on plain tensors) of a resolved PPO config.
 
     Args:
         cfg: a resolved PPO config.
@@ -116,7 +117,8 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
     Returns:
         ``{"conditioning", "actor", "critic", "advantage", "loss", "policy", "probe_log"}``; ``policy`` is what
         collects and is evaluated (the actor, or for ``ppo_ep`` the probe-then-actor
-        :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`); ``probe_log`` is phase 1's per-batch log (``ppo_ep``).
+        :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`); ``probe_log`` is phase 1's per-batch log (``ppo_ep``). The collecting policy runs the actor on plain tensors
+        (:class:`~torchrl_cadm.modelfree.fused.FusedActor`: the actor's values, bit for bit).
     """
     ctx, lo = cfg["context"], cfg["loss"]
     encoder = None
@@ -128,14 +130,14 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
     actor, critic = make_ppo_modules(task, conditioning, hidden=tuple(cfg["networks"]["hidden"]))
     actor.to(cfg["device"])
     critic.to(cfg["device"])
-    policy, probe_log = actor, None
+    policy, probe_log = FusedActor(actor), None
     if cfg["method"] == "ppo_ep":
         if train_probe:
             probe_log = train_probe_phase(task, cfg, conditioning, frames=ctx["ep_probe_frames"], verbose=verbose)
         conditioning.freeze_probe()
-        policy = ProbingPolicy(actor, conditioning)
+        policy = ProbingPolicy(policy, conditioning)
     advantage = GAE(gamma=lo["gamma"], lmbda=lo["lmbda"], value_network=critic, average_gae=False)
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=lo["clip_epsilon"], entropy_coeff=lo["entropy_coeff"],
+    loss = FusedClipPPOLoss(actor, critic, clip_epsilon=lo["clip_epsilon"], entropy_coeff=lo["entropy_coeff"],
                        critic_coeff=lo["critic_coeff"], loss_critic_type="l2",
                        normalize_advantage=bool(lo["normalize_advantage"]),
                        clip_value=bool(lo["clip_value"]))

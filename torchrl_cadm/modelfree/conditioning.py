@@ -109,12 +109,16 @@ class PolicyInput(KeyedModule):
         """Merge the raw features of a collected batch ``td`` into the running statistics."""
         self.normalizer.update(self.raw_features(td))
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def features(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The policy input ``[*B, input_dim]`` of ``tensordict`` (what :meth:`forward` writes under ``out_key``)."""
         x = self.normalizer(self.raw_features(tensordict))
         extra = self.extra_features(tensordict)
         if extra is not None:
             x = torch.cat([x, extra.to(x.dtype)], dim=-1)
-        tensordict.set(self._keys["policy_input"], x)
+        return x
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self._keys["policy_input"], self.features(tensordict))
         return tensordict
 
 

@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 import torch
 
 from torchrl_cadm.modelfree.config import METHOD_LABELS, ppo_departures, resolve_ppo_config
+from torchrl_cadm.modelfree.fused import minibatch_indices
 from torchrl_cadm.training.run_kind import RunKind
 
 
@@ -86,15 +87,18 @@ class EpisodeReturns:
         return finished
 
 
-def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequence[torch.nn.Parameter]) -> dict:
+def update(parts: Mapping, data, optimizer, cfg: Mapping, params: Sequence[torch.nn.Parameter]) -> dict:
     """One PPO update on a collected ``[num_envs, T]`` batch; returns the mean of each logged loss term.
 
-    ``buffer`` is an empty-able replay buffer with a without-replacement sampler and no fixed batch size (each epoch
-    is ``minibatches`` draws of ``ceil(frames / minibatches)``)."""
+    Each epoch is ``minibatches`` draws of ``ceil(frames / minibatches)`` steps without replacement
+    (:func:`~torchrl_cadm.modelfree.fused.minibatch_indices`: the draws, and the random stream, of a TorchRL replay
+    buffer with ``SamplerWithoutReplacement``). ``parts["loss"]`` is a ``ClipPPOLoss``; with a ``terms`` method
+    (:class:`~torchrl_cadm.modelfree.fused.FusedClipPPOLoss`) its terms are read without an output tensordict."""
     conditioning, loss_module = parts["conditioning"], parts["loss"]
     o = cfg["optim"]
     beta = float(cfg["context"]["pc_beta"])
     pop_kl = getattr(conditioning, "pop_kl", None)
+    loss_terms = getattr(loss_module, "terms", loss_module)
     scaler = parts.get("reward_scaler")
     if scaler is not None:  # the advantages and value targets see scaled rewards; the logged returns do not
         shape = (data.shape[0], data.shape[1])
@@ -108,31 +112,28 @@ def update(parts: Mapping, data, buffer, optimizer, cfg: Mapping, params: Sequen
         flat = data.reshape(-1)
         if acting is not None:  # PPO + EP: the probe's steps are not the actor's
             flat = flat[acting(flat)]
-        buffer.empty()
-        buffer.extend(flat)
+        flat = flat.exclude("next")  # the loss reads the step's own entries (GAE has used the next ones)
         size = -(-len(flat) // o["minibatches"])
         sums: dict[str, float] = {}
         steps = 0
-        for _ in range(o["epochs"]):
-            for _ in range(o["minibatches"]):
-                batch = buffer.sample(size)
-                out = loss_module(batch)
-                terms = {k: v for k, v in out.items() if k.startswith("loss_")}
-                kl = pop_kl() if pop_kl is not None else None
-                if kl is not None:
-                    terms["loss_kl"] = beta * kl.mean()
-                total = sum(terms.values())
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                if o["max_grad_norm"] is not None:
-                    torch.nn.utils.clip_grad_norm_(params, float(o["max_grad_norm"]))
-                optimizer.step()
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                for k in ("entropy", "kl_approx", "clip_fraction", "explained_variance"):
-                    if k in out:
-                        sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
-                steps += 1
+        for index in minibatch_indices(len(flat), size, o["epochs"] * o["minibatches"]):
+            out = loss_terms(flat[index])
+            terms = {k: v for k, v in out.items() if k.startswith("loss_")}
+            kl = pop_kl() if pop_kl is not None else None
+            if kl is not None:
+                terms["loss_kl"] = beta * kl.mean()
+            total = sum(terms.values())
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            if o["max_grad_norm"] is not None:
+                torch.nn.utils.clip_grad_norm_(params, float(o["max_grad_norm"]), foreach=True)
+            optimizer.step()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            for k in ("entropy", "kl_approx", "clip_fraction", "explained_variance"):
+                if k in out:
+                    sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
+            steps += 1
     # after the epochs: the next batch is collected and updated under the same statistics (first ratio 1)
     conditioning.update_normalizer(data)
     return {k: v / steps for k, v in sums.items()}

@@ -216,7 +216,6 @@ def train_probe(task, cfg: Mapping, ep: EnvironmentProbeInput, *, frames: int, v
     """
     from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
@@ -244,7 +243,6 @@ def train_probe(task, cfg: Mapping, ep: EnvironmentProbeInput, *, frames: int, v
     model_opt = torch.optim.Adam([*models[0].parameters(), *models[1].parameters(),
                                   *ep.embedding.parameters()], lr=1e-3)
     fpb = cfg["collector"]["frames_per_batch"]
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(fpb), sampler=SamplerWithoutReplacement())
     collector = Collector(env, ep.probe, frames_per_batch=fpb, total_frames=frames, device=cfg["device"])
     log, fitted = [], False
     try:
@@ -257,7 +255,7 @@ def train_probe(task, cfg: Mapping, ep: EnvironmentProbeInput, *, frames: int, v
                 fitted = True
             reward, gain = probe_rewards(flat, ep.embedding, models, k, update_models=model_opt)
             data.set(("next", "reward"), reward.reshape(data.shape).unsqueeze(-1))
-            update(parts, data, buffer, optimizer, cfg, params)
+            update(parts, data, optimizer, cfg, params)
             collector.update_policy_weights_()
             log.append({"frames": (len(log) + 1) * fpb, "gain": float(gain.mean()) if gain.numel() else None})
             if verbose:

@@ -1,0 +1,133 @@
+"""The plain-tensor PPO hot path equals TorchRL's modules bit for bit: the collecting actor, the loss and its
+gradients for every conditioning and both action types, and the minibatches of a replay buffer's sampler."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_cadm.envs import get_task, make_env
+from torchrl_cadm.modelfree import build_ppo
+from torchrl_cadm.modelfree.config import resolve_ppo_config
+from torchrl_cadm.modelfree.fused import FusedActor, FusedClipPPOLoss, minibatch_indices
+from torchrl_cadm.modelfree.ppo import noise_reuse
+from torchrl_cadm.modules import ContextEncoder
+
+METHODS = ["ppo", "stacked_ppo", "ppo_cadm", "ppo_pc"]
+LOSS_KWARGS = {"clip_epsilon": 0.2, "entropy_coeff": 0.01, "critic_coeff": 0.25, "loss_critic_type": "l2",
+               "normalize_advantage": True, "clip_value": True}
+
+
+def _parts(method: str, task_name: str, monkeypatch, tmp_path):
+    task = get_task(task_name)
+    cfg = resolve_ppo_config({"method": method, "env": {"task": task_name, "num_envs": 3, "history_length": 4},
+                              "collector": {"frames_per_batch": 60},
+                              "networks": {"hidden": [16, 16]},
+                              "context": {"pc_hidden": [16], "pc_latent_dim": 3,
+                                          "cadm_run_dir": str(tmp_path) if method == "ppo_cadm" else None}})
+    if method == "ppo_cadm":  # a random encoder stands in for a trained run's
+        encoder = ContextEncoder(task.obs_dim, task.action_dim, history_length=4, hidden=(16,), context_dim=5)
+        monkeypatch.setattr("torchrl_cadm.modelfree.build.load_cadm_encoder", lambda *a, **k: encoder)
+    torch.manual_seed(0)
+    return cfg, task, build_ppo(cfg, task)
+
+
+def _batch(cfg, task, parts, frames: int = 60):
+    """A collected batch with advantages, value targets and moved normalizers (so that none is the identity)."""
+    env = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=1, history_length=cfg["env"]["history_length"])
+    primer = getattr(parts["conditioning"], "make_tensordict_primer", None)
+    if primer is not None:
+        env = env.append_transform(primer())
+    collector = Collector(env, parts["actor"], frames_per_batch=frames, total_frames=frames)
+    data = next(iter(collector))
+    collector.shutdown()
+    parts["conditioning"].update_normalizer(data)
+    with noise_reuse(parts["conditioning"]), torch.no_grad():
+        parts["advantage"](data)
+    return data.reshape(-1).exclude("next")
+
+
+@pytest.mark.parametrize("task_name", ["pendulum", "cartpole"])
+@pytest.mark.parametrize("method", METHODS)
+def test_fused_loss_and_gradients_equal_clip_ppo_loss(method, task_name, monkeypatch, tmp_path):
+    cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path)
+    flat = _batch(cfg, task, parts)
+    actor, critic, cond = parts["actor"], parts["critic"], parts["conditioning"]
+    with torch.no_grad():  # the policy moved since it collected: ratios away from 1, some clipped
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    results = []
+    for loss_cls in (ClipPPOLoss, FusedClipPPOLoss):
+        loss = loss_cls(actor, critic, **LOSS_KWARGS)
+        loss.clip_epsilon.copy_(0.05)  # annealed in place, as the recipe does: both must read the buffer
+        for p in [*actor.parameters(), *critic.parameters()]:
+            p.grad = None
+        torch.manual_seed(3)
+        with noise_reuse(cond):
+            out = loss(flat[:40])
+            kl = cond.pop_kl() if hasattr(cond, "pop_kl") else None
+        terms = [k for k in out.keys() if k.startswith("loss_")]
+        total = sum(out.get(k) for k in terms) + (kl.mean() if kl is not None else 0)
+        total.backward()
+        grads = [p.grad.clone() for p in [*actor.parameters(), *critic.parameters()] if p.grad is not None]
+        logged = {k: out.get(k) for k in ("entropy", "kl_approx", "clip_fraction", "value_clip_fraction",
+                                          "explained_variance")}
+        results.append((terms, {k: out.get(k) for k in terms}, logged, grads, torch.rand(())))
+    (terms0, loss0, log0, grad0, rng0), (terms1, loss1, log1, grad1, rng1) = results
+    assert terms0 == terms1 == ["loss_objective", "loss_entropy", "loss_critic"]
+    assert float(log0["clip_fraction"]) > 0  # the clip is active, so both branches of the surrogate are compared
+    for k in terms0:
+        assert torch.equal(loss0[k], loss1[k]), k
+    for k, v in log0.items():
+        assert torch.equal(v, log1[k]), k
+    assert len(grad0) == len(grad1) > 0 and all(torch.equal(a, b) for a, b in zip(grad0, grad1))
+    assert torch.equal(rng0, rng1)  # the same random numbers were drawn (the entropy's sample)
+
+
+@pytest.mark.parametrize("task_name", ["pendulum", "cartpole"])
+@pytest.mark.parametrize("method", METHODS)
+def test_fused_actor_collects_what_the_actor_collects(method, task_name, monkeypatch, tmp_path):
+    cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path)
+    _batch(cfg, task, parts)  # normalizers moved
+    data = []
+    for policy in (parts["actor"], FusedActor(parts["actor"])):
+        env = make_env(task, "train", num_envs=3, seed=5, history_length=4)
+        primer = getattr(parts["conditioning"], "make_tensordict_primer", None)
+        if primer is not None:
+            env = env.append_transform(primer())
+        torch.manual_seed(11)
+        collector = Collector(env, policy, frames_per_batch=45, total_frames=45)
+        data.append(next(iter(collector)))
+        collector.shutdown()
+    old, new = data
+    assert set(old.keys(True, True)) == set(new.keys(True, True))
+    for key in old.keys(True, True):
+        assert torch.equal(old.get(key), new.get(key)), key
+    td = old[:, 0].exclude("next")
+    with set_exploration_type(ExplorationType.DETERMINISTIC):  # evaluation: the actor's own call
+        assert torch.equal(parts["actor"](td.clone())["action"], FusedActor(parts["actor"])(td.clone())["action"])
+
+
+@pytest.mark.parametrize("n, minibatches", [(60, 4), (59, 4), (5, 4)])
+def test_minibatch_indices_are_the_replay_buffer_sampler_draws(n, minibatches):
+    size = -(-n // minibatches)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement())
+    buffer.extend(TensorDict({"i": torch.arange(n)}, [n]))
+    torch.manual_seed(0)
+    drawn = [buffer.sample(size)["i"] for _ in range(3 * minibatches)]
+    after_buffer = torch.rand(())
+    torch.manual_seed(0)
+    ours = list(minibatch_indices(n, size, 3 * minibatches))
+    assert torch.equal(torch.rand(()), after_buffer)  # the same random stream consumed
+    assert len(ours) == len(drawn) and all(torch.equal(a, b) for a, b in zip(ours, drawn))
+
+
+def test_fused_loss_refuses_what_it_does_not_implement(monkeypatch, tmp_path):
+    _, _, parts = _parts("ppo", "pendulum", monkeypatch, tmp_path)
+    with pytest.raises(ValueError, match="separate_losses; use ClipPPOLoss"):
+        FusedClipPPOLoss(parts["actor"], parts["critic"], separate_losses=True)
+    with pytest.raises(TypeError, match="expected a make_ppo_modules actor"):
+        FusedClipPPOLoss(parts["critic"], parts["critic"])

@@ -12,7 +12,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.modelfree import build_ppo
 from torchrl_cadm.modelfree.config import resolve_ppo_config
-from torchrl_cadm.modelfree.fused import FusedActor, FusedClipPPOLoss, minibatch_indices
+from torchrl_cadm.modelfree.fused import FusedActor, FusedClipPPOLoss, minibatches
 from torchrl_cadm.modelfree.ppo import noise_reuse
 from torchrl_cadm.modules import ContextEncoder
 
@@ -26,7 +26,8 @@ def _parts(method: str, task_name: str, monkeypatch, tmp_path):
     cfg = resolve_ppo_config({"method": method, "env": {"task": task_name, "num_envs": 3, "history_length": 4},
                               "collector": {"frames_per_batch": 60},
                               "networks": {"hidden": [16, 16]},
-                              "context": {"pc_hidden": [16], "pc_latent_dim": 3,
+                              "context": {"pc_hidden": [16], "pc_latent_dim": 3, "ep_probe_frames": 120,
+                                          "ep_model_hidden": [16],
                                           "cadm_run_dir": str(tmp_path) if method == "ppo_cadm" else None}})
     if method == "ppo_cadm":  # a random encoder stands in for a trained run's
         encoder = ContextEncoder(task.obs_dim, task.action_dim, history_length=4, hidden=(16,), context_dim=5)
@@ -35,8 +36,8 @@ def _parts(method: str, task_name: str, monkeypatch, tmp_path):
     return cfg, task, build_ppo(cfg, task)
 
 
-def _batch(cfg, task, parts, frames: int = 60):
-    """A collected batch with advantages, value targets and moved normalizers (so that none is the identity)."""
+def _collect(cfg, task, parts, frames: int = 60):
+    """A collected ``[num_envs, T]`` batch, the normalizers moved by it (so that none is the identity)."""
     env = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=1, history_length=cfg["env"]["history_length"])
     primer = getattr(parts["conditioning"], "make_tensordict_primer", None)
     if primer is not None:
@@ -45,6 +46,12 @@ def _batch(cfg, task, parts, frames: int = 60):
     data = next(iter(collector))
     collector.shutdown()
     parts["conditioning"].update_normalizer(data)
+    return data
+
+
+def _batch(cfg, task, parts, frames: int = 60):
+    """A flat collected batch with advantages and value targets."""
+    data = _collect(cfg, task, parts, frames)
     with noise_reuse(parts["conditioning"]), torch.no_grad():
         parts["advantage"](data)
     return data.reshape(-1).exclude("next")
@@ -88,12 +95,17 @@ def test_fused_loss_and_gradients_equal_clip_ppo_loss(method, task_name, monkeyp
 
 
 @pytest.mark.parametrize("task_name", ["pendulum", "cartpole"])
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", [*METHODS, "ppo_ep"])
 def test_fused_actor_collects_what_the_actor_collects(method, task_name, monkeypatch, tmp_path):
+    from torchrl_cadm.modelfree.probing import ProbingPolicy
+
     cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path)
     _batch(cfg, task, parts)  # normalizers moved
+    policies = (parts["actor"], FusedActor(parts["actor"]))
+    if method == "ppo_ep":  # the probe acts for the first K steps of each episode
+        policies = tuple(ProbingPolicy(p, parts["conditioning"]) for p in policies)
     data = []
-    for policy in (parts["actor"], FusedActor(parts["actor"])):
+    for policy in policies:
         env = make_env(task, "train", num_envs=3, seed=5, history_length=4)
         primer = getattr(parts["conditioning"], "make_tensordict_primer", None)
         if primer is not None:
@@ -111,16 +123,16 @@ def test_fused_actor_collects_what_the_actor_collects(method, task_name, monkeyp
         assert torch.equal(parts["actor"](td.clone())["action"], FusedActor(parts["actor"])(td.clone())["action"])
 
 
-@pytest.mark.parametrize("n, minibatches", [(60, 4), (59, 4), (5, 4)])
-def test_minibatch_indices_are_the_replay_buffer_sampler_draws(n, minibatches):
-    size = -(-n // minibatches)
+@pytest.mark.parametrize("n, per_pass", [(60, 4), (59, 4), (5, 4)])
+def test_minibatches_are_the_replay_buffer_sampler_draws(n, per_pass):
+    size = -(-n // per_pass)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement())
     buffer.extend(TensorDict({"i": torch.arange(n)}, [n]))
     torch.manual_seed(0)
-    drawn = [buffer.sample(size)["i"] for _ in range(3 * minibatches)]
+    drawn = [buffer.sample(size)["i"] for _ in range(3 * per_pass)]
     after_buffer = torch.rand(())
     torch.manual_seed(0)
-    ours = list(minibatch_indices(n, size, 3 * minibatches))
+    ours = [m["i"] for m in minibatches(TensorDict({"i": torch.arange(n)}, [n]), size, 3 * per_pass)]
     assert torch.equal(torch.rand(()), after_buffer)  # the same random stream consumed
     assert len(ours) == len(drawn) and all(torch.equal(a, b) for a, b in zip(ours, drawn))
 
@@ -131,3 +143,82 @@ def test_fused_loss_refuses_what_it_does_not_implement(monkeypatch, tmp_path):
         FusedClipPPOLoss(parts["actor"], parts["critic"], separate_losses=True)
     with pytest.raises(TypeError, match="expected a make_ppo_modules actor"):
         FusedClipPPOLoss(parts["critic"], parts["critic"])
+
+
+def test_ppo_builds_on_a_multi_dimensional_action_task_and_the_fused_loss_matches(monkeypatch, tmp_path):
+    """HalfCheetah (6 actions, bounds given as one scalar): the actor's bounds broadcast, both paths agree."""
+    cfg, task, parts = _parts("ppo", "halfcheetah", monkeypatch, tmp_path)
+    flat = _batch(cfg, task, parts, frames=30)
+    assert flat["action"].shape == (30, 6) and bool((flat["action"].abs() <= 1).all())
+    torch.manual_seed(0)
+    old = ClipPPOLoss(parts["actor"], parts["critic"], **LOSS_KWARGS)(flat)
+    torch.manual_seed(0)
+    new = FusedClipPPOLoss(parts["actor"], parts["critic"], **LOSS_KWARGS)(flat)
+    for k in ("loss_objective", "loss_entropy", "loss_critic"):
+        assert torch.equal(old[k], new[k]), k
+
+
+def _reference_update(parts, data, optimizer, cfg, params) -> dict:
+    """The PPO update on TorchRL's own pieces: ``ClipPPOLoss`` and a replay buffer with
+    ``SamplerWithoutReplacement`` (what ``torchrl_cadm.modelfree.ppo.update`` did before the fused path)."""
+    o, cond = cfg["optim"], parts["conditioning"]
+    loss_module = ClipPPOLoss(parts["actor"], parts["critic"], **LOSS_KWARGS)
+    loss_module.clip_epsilon.copy_(parts["loss"].clip_epsilon)
+    pop_kl = getattr(cond, "pop_kl", None)
+    acting = getattr(cond, "acting_mask", None)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.numel()), sampler=SamplerWithoutReplacement())
+    sums, steps = {}, 0
+    shape = (data.shape[0], data.shape[1])
+    reward = data.get(("next", "reward"))
+    scaled = parts["reward_scaler"](reward.reshape(shape), data.get(("next", "done")).reshape(shape))
+    data.set(("next", "reward"), scaled.reshape(reward.shape))
+    with noise_reuse(cond):
+        with torch.no_grad():
+            parts["advantage"](data)
+        flat = data.reshape(-1)
+        if acting is not None:
+            flat = flat[acting(flat)]
+        buffer.extend(flat)
+        size = -(-len(flat) // o["minibatches"])
+        for _ in range(o["epochs"] * o["minibatches"]):
+            out = loss_module(buffer.sample(size))
+            terms = {k: v for k, v in out.items() if k.startswith("loss_")}
+            kl = pop_kl() if pop_kl is not None else None
+            if kl is not None:
+                terms["loss_kl"] = float(cfg["context"]["pc_beta"]) * kl.mean()
+            total = sum(terms.values())
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(params, float(o["max_grad_norm"]))
+            optimizer.step()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            for k in ("entropy", "kl_approx", "clip_fraction", "explained_variance"):
+                sums[k] = sums.get(k, 0.0) + float(out.get(k).detach().mean())
+            steps += 1
+    cond.update_normalizer(data)
+    return {k: v / steps for k, v in sums.items()}
+
+
+@pytest.mark.parametrize("method", [*METHODS, "ppo_ep"])
+def test_the_fused_update_equals_the_update_on_torchrl_modules(method, monkeypatch, tmp_path):
+    """Two PPO updates of the same batch from the same state: the same logged means, parameters, normalizer
+    statistics and random stream, bit for bit (the fused loss reads only its ``read_keys`` of each minibatch)."""
+    from torchrl_cadm.modelfree.ppo import update
+    from torchrl_cadm.training.harness import parameters
+
+    runs = []
+    for fused in (False, True):
+        cfg, task, parts = _parts(method, "pendulum", monkeypatch, tmp_path)
+        cfg["optim"].update(epochs=2, minibatches=3)
+        data = _collect(cfg, task, parts)
+        params = parameters(parts["actor"], parts["critic"], trainable_only=True)
+        optimizer = torch.optim.Adam(params, lr=1e-3, foreach=True)
+        torch.manual_seed(7)
+        logged = (update if fused else _reference_update)(parts, data.clone(), optimizer, cfg, params)
+        state = {k: v.clone() for k, v in {**parts["actor"].state_dict(), **parts["critic"].state_dict()}.items()}
+        runs.append((logged, state, torch.rand(())))
+    (log0, state0, rng0), (log1, state1, rng1) = runs
+    assert log0 == log1
+    assert state0.keys() == state1.keys() and all(torch.equal(state0[k], state1[k]) for k in state0)
+    assert torch.equal(rng0, rng1)

@@ -16,7 +16,7 @@ losses and gradients (``tests/test_fused_ppo.py`` checks each conditioning again
 - :class:`FusedClipPPOLoss`: ``ClipPPOLoss`` whose forward is the clipped surrogate, the entropy bonus and the
   clipped value loss computed from the networks directly (TorchRL's own helpers for the advantage normalization,
   the entropy estimate, the value clipping and the reduction).
-- :func:`minibatch_indices`: the minibatches TorchRL's ``SamplerWithoutReplacement`` would draw from a replay buffer
+- :func:`minibatches`: the minibatches TorchRL's ``SamplerWithoutReplacement`` would draw from a replay buffer
   holding the batch, drawn from the same random stream, without the buffer.
 
 Both read the actor and critic :func:`~torchrl_cadm.modelfree.policies.make_ppo_modules` builds (the conditioning
@@ -25,17 +25,24 @@ module, then one network each).
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
+from collections.abc import Callable, Iterator
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, TensorDictSequential
 from tensordict.nn.probabilistic import interaction_type
-from torchrl.modules.distributions.utils import sample_and_log_prob
+from torch import nn
+from torch.distributions.utils import _standard_normal
+from torch.nn import functional as F
+from torchrl.modules import MLP, TanhNormal
+from torchrl.modules.distributions.utils import safeatanh_noeps, safetanh_noeps, sample_and_log_prob
 from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.common import AUTO_LOSS_MASK_KEYS
 from torchrl.objectives.utils import _clip_value_loss, distance_loss
 
 from torchrl_cadm.modelfree.conditioning import PolicyInput
+from torchrl_cadm.modules._keys import KeyedModule
 
 
 def _split_actor(actor) -> tuple:
@@ -62,16 +69,112 @@ def _split_critic(critic) -> tuple:
     return modules[0], modules[1]
 
 
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+
+
+def _normal_log_prob(loc: torch.Tensor, scale: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``Independent(Normal(loc, scale), 1).log_prob(x)``, the same operations in the same order."""
+    var = scale**2
+    return (-((x - loc) ** 2) / (2 * var) - scale.log() - _LOG_SQRT_2PI).sum(-1)
+
+
+def _tanh_log_det(x: torch.Tensor) -> torch.Tensor:
+    """``log |d tanh(x) / dx|`` summed over the action (``TanhTransform.log_abs_det_jacobian``'s formula)."""
+    return (2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))).sum(-1)
+
+
+def _no_graph(x: torch.Tensor) -> bool:
+    return not (x.requires_grad and torch.is_grad_enabled())
+
+
+def _safe_tanh(x: torch.Tensor) -> torch.Tensor:
+    """TorchRL's ``safetanh_noeps``; without a graph to build, its forward's operations directly (the
+    ``autograd.Function`` call costs more than the operations)."""
+    if _no_graph(x):
+        lim = 1.0 - torch.finfo(x.dtype).resolution
+        return x.tanh().clamp(-lim, lim)
+    return safetanh_noeps(x)
+
+
+def _safe_atanh(y: torch.Tensor) -> torch.Tensor:
+    """TorchRL's ``safeatanh_noeps`` (directly without a graph to build, as :func:`_safe_tanh`)."""
+    if _no_graph(y):
+        lim = 1.0 - torch.finfo(y.dtype).resolution
+        return y.clamp(-lim, lim).atanh()
+    return safeatanh_noeps(y)
+
+
+def tanh_normal_log_prob(loc: torch.Tensor, scale: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``TanhNormal(loc, scale).log_prob(action)`` (bounds -1 and 1) computed as TorchRL computes it: the safe
+    inverse tanh of the action, the Jacobian term, the base Normal's log-probability."""
+    x = _safe_atanh(action)
+    return (0.0 - _tanh_log_det(x)) + _normal_log_prob(loc, scale, x)
+
+
+def tanh_normal_rsample_and_log_prob(loc: torch.Tensor, scale: torch.Tensor,
+                                     sample_shape: torch.Size = torch.Size()) -> tuple[torch.Tensor, torch.Tensor]:
+    """``TanhNormal(loc, scale).rsample_and_log_prob(sample_shape)`` (bounds -1 and 1): the same draw from the
+    global generator, the same operations."""
+    preimage = loc + _standard_normal(sample_shape + loc.shape, dtype=loc.dtype, device=loc.device) * scale
+    return _safe_tanh(preimage), _normal_log_prob(loc, scale, preimage) - _tanh_log_det(preimage)
+
+
+def _is_unit_tanh_normal(dist_class, kwargs: dict) -> bool:
+    """A :class:`~torchrl.modules.TanhNormal` over ``[-1, 1]`` with a plain location (what the helpers above
+    compute)."""
+    if dist_class is not TanhNormal or kwargs.get("tanh_loc", False) or not kwargs.get("safe_tanh", True):
+        return False
+    if kwargs.get("event_dims") not in (None, 1) or set(kwargs) - {"low", "high", "tanh_loc", "safe_tanh",
+                                                                     "event_dims", "upscale"}:
+        return False
+    low, high = torch.as_tensor(kwargs.get("low", -1.0)), torch.as_tensor(kwargs.get("high", 1.0))
+    return bool((low == -1.0).all() and (high == 1.0).all())
+
+
+def _check_params(loc: torch.Tensor, scale: torch.Tensor) -> None:
+    """The checks the distribution's argument validation makes, with a message that says where it comes from."""
+    if not (torch.isfinite(loc).all() and (scale > 0).all() and torch.isfinite(scale).all()):
+        raise ValueError("the actor produced a non-finite location or a non-positive scale (diverged training?)")
+
+
+def _plain_layers(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``module``'s forward as a chain of plain calls: the linear and tanh layers of (nested) ``nn.Sequential``
+    containers as ``F.linear`` / ``torch.tanh`` on their current parameters, any other layer called as it is. The
+    same operations, without a module call per layer."""
+    steps: list[Callable] = []
+
+    def flatten(m: nn.Module) -> None:
+        if type(m) is nn.Sequential or (isinstance(m, MLP) and not m._reshape_out):
+            for child in m:
+                flatten(child)
+        elif type(m) is nn.Linear:
+            steps.append(lambda x, m=m: F.linear(x, m.weight, m.bias))
+        elif type(m) is nn.Tanh:
+            steps.append(torch.tanh)
+        else:
+            steps.append(m)
+
+    flatten(module)
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for step in steps:
+            x = step(x)
+        return x
+
+    return forward
+
+
 class _ActorPieces:
     """The actor's conditioning, network and distribution, called on plain tensors."""
 
     def __init__(self, actor):
         self.conditioning, net, prob = _split_actor(actor)
-        self.network = net.module
+        self.network = _plain_layers(net.module)
         self.param_keys = list(net.out_keys)
         self.dist_keys = [k[-1] if isinstance(k, tuple) else k for k in prob.dist_keys]
         self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
         self.input_key = self.conditioning.key("policy_input")
+        self.unit_tanh_normal = _is_unit_tanh_normal(self.dist_class, self.dist_kwargs) and len(self.dist_keys) == 2
 
     def params(self, x: torch.Tensor) -> tuple:
         out = self.network(x)
@@ -79,6 +182,10 @@ class _ActorPieces:
 
     def dist(self, params: tuple):
         return self.dist_class(**dict(zip(self.dist_keys, params)), **self.dist_kwargs)
+
+    def loc_scale(self, params: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+        named = dict(zip(self.dist_keys, params))
+        return torch.broadcast_tensors(named["loc"], named["scale"])  # as the Normal distribution broadcasts them
 
 
 class FusedActor(TensorDictModuleBase):
@@ -129,8 +236,13 @@ class FusedActor(TensorDictModuleBase):
         p = self._pieces
         x = p.conditioning.features(tensordict)
         params = p.params(x)
-        dist = p.dist(params)
-        action, log_prob = sample_and_log_prob(dist, torch.Size(), reparameterize=dist.has_rsample)
+        if p.unit_tanh_normal:
+            loc, scale = p.loc_scale(params)
+            _check_params(loc, scale)
+            action, log_prob = tanh_normal_rsample_and_log_prob(loc, scale)
+        else:
+            dist = p.dist(params)
+            action, log_prob = sample_and_log_prob(dist, torch.Size(), reparameterize=dist.has_rsample)
         tensordict.set(p.input_key, x)
         for key, value in zip(p.param_keys, params):
             tensordict.set(key, value)
@@ -176,7 +288,17 @@ class FusedClipPPOLoss(ClipPPOLoss):
             raise ValueError(f"FusedClipPPOLoss does not implement {', '.join(refused)}; use ClipPPOLoss")
         self._actor = _ActorPieces(actor_network)
         self._critic_conditioning, critic_head = _split_critic(critic_network)
-        self._critic_network = critic_head.module
+        self._critic_network = _plain_layers(critic_head.module)
+
+    @property
+    def read_keys(self) -> list:
+        """Every entry :meth:`terms` may read (a minibatch needs no other): the loss's keys, the loss masks, and
+        every key of the conditioning modules (theirs and their submodules')."""
+        k = self.tensor_keys
+        conditioning = [key for cond in (self._actor.conditioning, self._critic_conditioning) for m in cond.modules()
+                        if isinstance(m, KeyedModule) for key in m._keys.values()]
+        return list(dict.fromkeys([k.advantage, k.value_target, k.value, k.action, k.sample_log_prob,
+                                   *AUTO_LOSS_MASK_KEYS, *conditioning]))
 
     def terms(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
         """The loss terms (``loss_*``, with their graphs) and the logged values of a minibatch ``[B]``."""
@@ -186,8 +308,14 @@ class FusedClipPPOLoss(ClipPPOLoss):
         prev_log_prob = tensordict.get(keys.sample_log_prob)
         if prev_log_prob.requires_grad:
             raise RuntimeError(f"tensordict stored {keys.sample_log_prob} requires grad.")
-        dist = a.dist(a.params(a.conditioning.features(tensordict)))
-        log_prob = dist.log_prob(tensordict.get(keys.action))
+        params = a.params(a.conditioning.features(tensordict))
+        if a.unit_tanh_normal:
+            loc, scale = a.loc_scale(params)
+            _check_params(loc, scale)
+            log_prob, dist = tanh_normal_log_prob(loc, scale, tensordict.get(keys.action)), None
+        else:
+            dist = a.dist(params)
+            log_prob = dist.log_prob(tensordict.get(keys.action))
         log_weight = (log_prob - prev_log_prob).unsqueeze(-1)
         kl_approx = (prev_log_prob - log_prob).unsqueeze(-1)
         gain1 = log_weight.exp() * advantage
@@ -197,7 +325,11 @@ class FusedClipPPOLoss(ClipPPOLoss):
         gain = torch.stack([gain1, gain2], -1).min(dim=-1).values
         out = {"loss_objective": -gain, "clip_fraction": clip_fraction, "kl_approx": kl_approx.detach().mean()}
         if self.entropy_bonus:
-            entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
+            if dist is None:  # ClipPPOLoss's estimate for a TanhNormal: minus the log-probability of one draw
+                draws = tanh_normal_rsample_and_log_prob(loc, scale, torch.Size((self.samples_mc_entropy,)))[1]
+                entropy = (-draws.mean(0)).unsqueeze(-1)
+            else:
+                entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
             out["entropy"] = entropy.detach().mean()
             out["loss_entropy"] = self._weighted_loss_entropy(entropy)
         if self._has_critic:
@@ -228,21 +360,26 @@ class FusedClipPPOLoss(ClipPPOLoss):
         return TensorDict(self.terms(tensordict))
 
 
-def minibatch_indices(n: int, size: int, count: int) -> Iterator[torch.Tensor]:
-    """``count`` minibatches of ``size`` indices (the last of a pass may be shorter) over ``n`` rows without
-    replacement, as a ``TensorDictReplayBuffer`` with ``SamplerWithoutReplacement()`` holding ``n`` rows draws them
-    after ``empty()`` and ``extend``: a ``torch.randperm(n)`` from the global generator at the first draw, consumed
-    from the front, and a new one drawn as soon as a draw empties it (so the random stream advances exactly as
-    with the buffer).
+def minibatches(batch: TensorDictBase, size: int, count: int) -> Iterator[TensorDictBase]:
+    """``count`` minibatches of ``size`` rows of ``batch`` (the last of a pass may be shorter) without replacement,
+    the rows a ``TensorDictReplayBuffer`` with ``SamplerWithoutReplacement()`` holding ``batch`` draws after
+    ``empty()`` and ``extend``: a ``torch.randperm(len(batch))`` from the global generator at the first draw,
+    consumed from the front, and a new one drawn as soon as a draw empties it (so the random stream advances
+    exactly as with the buffer). Each pass gathers the batch in its permuted order once; its minibatches are
+    slices of that.
 
     Example:
         >>> _ = torch.manual_seed(0)
-        >>> [len(i) for i in minibatch_indices(10, 4, 4)]
+        >>> [len(m) for m in minibatches(TensorDict({"x": torch.arange(10)}, [10]), 4, 4)]
         [4, 4, 2, 4]
     """
-    perm = torch.randperm(n)
+    n = len(batch)
+    perm, start, shuffled = torch.randperm(n), 0, None
     for _ in range(count):
-        index, perm = perm[:size], perm[size:]
-        if perm.numel() == 0:
-            perm = torch.randperm(n)
-        yield index
+        if shuffled is None:
+            shuffled = batch[perm]
+        chunk = shuffled[start:start + size]
+        start += size
+        if start >= n:  # the pass is used up: the sampler draws the next permutation right away
+            perm, start, shuffled = torch.randperm(n), 0, None
+        yield chunk

@@ -67,8 +67,9 @@ def make_actor(task, in_dim: int, *, hidden: Sequence[int] = (64, 64), in_key: N
         body = nn.Sequential(_mlp(in_dim, task.action_dim, hidden, 0.01),
                              AddStateIndependentNormalScale(task.action_dim))
         net = TensorDictModule(body, in_keys=[in_key], out_keys=["loc", "scale"])
-        low = torch.as_tensor(task.action_low, dtype=torch.float32).reshape(task.action_dim)
-        high = torch.as_tensor(task.action_high, dtype=torch.float32).reshape(task.action_dim)
+        # the task's bounds: one per action dimension, or one scalar for all of them
+        low = torch.broadcast_to(torch.as_tensor(task.action_low, dtype=torch.float32), (task.action_dim,)).clone()
+        high = torch.broadcast_to(torch.as_tensor(task.action_high, dtype=torch.float32), (task.action_dim,)).clone()
         dist_keys, dist_cls = ["loc", "scale"], TanhNormal
         dist_kwargs = {"low": low, "high": high, "tanh_loc": False}
     if conditioning is not None:

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 import torch
 
 from torchrl_cadm.modelfree.config import METHOD_LABELS, ppo_departures, resolve_ppo_config
-from torchrl_cadm.modelfree.fused import minibatch_indices
+from torchrl_cadm.modelfree.fused import minibatches
 from torchrl_cadm.training.run_kind import RunKind
 
 
@@ -91,7 +91,7 @@ def update(parts: Mapping, data, optimizer, cfg: Mapping, params: Sequence[torch
     """One PPO update on a collected ``[num_envs, T]`` batch; returns the mean of each logged loss term.
 
     Each epoch is ``minibatches`` draws of ``ceil(frames / minibatches)`` steps without replacement
-    (:func:`~torchrl_cadm.modelfree.fused.minibatch_indices`: the draws, and the random stream, of a TorchRL replay
+    (:func:`~torchrl_cadm.modelfree.fused.minibatches`: the draws, and the random stream, of a TorchRL replay
     buffer with ``SamplerWithoutReplacement``). ``parts["loss"]`` is a ``ClipPPOLoss``; with a ``terms`` method
     (:class:`~torchrl_cadm.modelfree.fused.FusedClipPPOLoss`) its terms are read without an output tensordict."""
     conditioning, loss_module = parts["conditioning"], parts["loss"]
@@ -112,12 +112,13 @@ def update(parts: Mapping, data, optimizer, cfg: Mapping, params: Sequence[torch
         flat = data.reshape(-1)
         if acting is not None:  # PPO + EP: the probe's steps are not the actor's
             flat = flat[acting(flat)]
-        flat = flat.exclude("next")  # the loss reads the step's own entries (GAE has used the next ones)
+        read_keys = getattr(loss_module, "read_keys", None)  # a fused loss says what it reads: index only that
+        flat = flat.select(*read_keys, strict=False) if read_keys is not None else flat.exclude("next")
         size = -(-len(flat) // o["minibatches"])
         sums: dict[str, float] = {}
         steps = 0
-        for index in minibatch_indices(len(flat), size, o["epochs"] * o["minibatches"]):
-            out = loss_terms(flat[index])
+        for batch in minibatches(flat, size, o["epochs"] * o["minibatches"]):
+            out = loss_terms(batch)
             terms = {k: v for k, v in out.items() if k.startswith("loss_")}
             kl = pop_kl() if pop_kl is not None else None
             if kl is not None:

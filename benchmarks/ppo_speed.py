@@ -50,6 +50,8 @@ sys.path.insert(0, str(HERE))
 
 from _meta import run_metadata  # noqa: E402
 
+from torchrl_cadm.metadata import provenance  # noqa: E402
+
 PAPER_FRAMES = 5_000_000
 
 #: the settings both libraries train with (the recipe's defaults; SB3's names in ``_sb3_child``)
@@ -150,7 +152,7 @@ def _median(rows: list[dict], key: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    start = time.time()
+    start, origin = time.time(), provenance()  # the code that runs is the tree's now, not at the end
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", default="pendulum,halfcheetah")
     parser.add_argument("--methods", default="ppo", help="our methods, comma-separated (ppo, stacked_ppo, ppo_cadm, "
@@ -172,7 +174,8 @@ def main(argv: list[str] | None = None) -> dict:
     if "ppo_cadm" in methods and not args.cadm_run_dir:
         methods.remove("ppo_cadm")
         notes.append("ppo_cadm left out: no --cadm-run-dir")
-    out = {"settings": SETTINGS, "sb3_version": stable_baselines3.__version__, "notes": notes, "tasks": {}}
+    out = {"settings": SETTINGS, "sb3_version": stable_baselines3.__version__, "notes": notes, "tasks": {},
+           "load_average_at_start": os.getloadavg()}  # other jobs on the machine (the ratios are within rounds)
     for task_name in args.tasks.split(","):
         rounds: dict[str, list[dict]] = {"sb3": [], **{m: [] for m in methods}}
         for r in range(args.repeats):
@@ -204,7 +207,8 @@ def main(argv: list[str] | None = None) -> dict:
         out["tasks"][task_name] = entry
         print(json.dumps({"task": task_name, **{k: {kk: round(vv, 3) for kk, vv in v.items()}
                                                  for k, v in summary.items()}}), flush=True)
-    out["meta"] = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start)
+    out["load_average_at_end"] = os.getloadavg()
+    out["meta"] = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start, origin)
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     return out

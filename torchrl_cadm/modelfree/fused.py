@@ -11,11 +11,15 @@ losses and gradients (``tests/test_fused_ppo.py`` checks each conditioning again
 ``tests/test_reproduce.py`` checks a committed Table 2 run update for update):
 
 - :class:`FusedActor`: the collection policy. It reads the policy input from the method's conditioning module,
-  runs the actor's network, builds the same distribution and draws with the same ``sample_and_log_prob`` call
-  TorchRL's ``ProbabilisticActor`` makes; under a deterministic interaction type it hands over to that actor.
+  runs the actor's network and draws the action and its log-probability as TorchRL's ``ProbabilisticActor`` does;
+  under a deterministic interaction type it hands over to that actor.
 - :class:`FusedClipPPOLoss`: ``ClipPPOLoss`` whose forward is the clipped surrogate, the entropy bonus and the
   clipped value loss computed from the networks directly (TorchRL's own helpers for the advantage normalization,
-  the entropy estimate, the value clipping and the reduction).
+  the value clipping and the reduction).
+- :func:`tanh_normal_log_prob` / :func:`tanh_normal_rsample_and_log_prob`: ``TanhNormal`` over ``[-1, 1]`` (every
+  continuous task here) as the operations its ``TransformedDistribution`` runs, without building the distribution
+  (any other distribution, e.g. CartPole's ``OneHotCategorical``, is built and called as TorchRL does); the networks
+  run as plain ``F.linear`` / ``tanh`` chains (:func:`_plain_layers`).
 - :func:`minibatches`: the minibatches TorchRL's ``SamplerWithoutReplacement`` would draw from a replay buffer
   holding the batch, drawn from the same random stream, without the buffer.
 

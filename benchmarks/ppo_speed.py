@@ -48,7 +48,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from _meta import run_metadata  # noqa: E402
+from _meta import finish  # noqa: E402
 
 from torchrl_cadm.metadata import provenance  # noqa: E402
 
@@ -207,11 +207,7 @@ def main(argv: list[str] | None = None) -> dict:
         out["tasks"][task_name] = entry
         print(json.dumps({"task": task_name, **{k: {kk: round(vv, 3) for kk, vv in v.items()}
                                                  for k, v in summary.items()}}), flush=True)
-    out["load_average_at_end"] = os.getloadavg()
-    out["meta"] = run_metadata(sys.argv if argv is None else [sys.argv[0], *argv], start, origin)
-    if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
-    return out
+    return finish(out, argv, start, origin, args.out)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,11 @@ Written: ``--out`` (JSON: per task, planner, budget, seed and corner the returns
 per task, regime, planner and budget the mean over seeds and its 90 % Student-t interval) and the figure beside it
 (``planner_quality.png``: a panel per task and regime, a line per planner, return against rows per decision).
 
+Interrupted, the same command continues: a missing model's training resumes from its checkpoint, and each
+evaluated (planner, budget, seed) row is appended to ``<--work>/<--out's name>.rows.jsonl`` as it is made and reused
+when the run directory, the evaluation settings and the commit are the same (a tree with uncommitted changes reuses
+nothing).
+
 Example::
 
     python benchmarks/planner_quality.py --tasks pendulum halfcheetah            # trains the models first
@@ -45,6 +50,7 @@ from _meta import run_metadata  # noqa: E402
 from _sections import student_t_quantile  # noqa: E402
 
 from torchrl_cadm.analysis.run import load_run  # noqa: E402
+from torchrl_cadm.metadata import provenance  # noqa: E402
 from torchrl_cadm.methods import make_policy  # noqa: E402
 from torchrl_cadm.planners import CEMPlanner, DynamicsModelEnv, ICEMPlanner, MPPIPlanner, RandomShootingPlanner  # noqa: E402
 from torchrl_cadm.training.collection import prepare_env  # noqa: E402
@@ -84,13 +90,40 @@ def train_run(task: str, method: str, preset: str, work: str, extra: list[str]) 
         return run_dir
     cmd = [sys.executable, os.path.join(ROOT, "recipes", f"{method}.py"), f"task={task}", f"preset={preset}",
            "progress=false", "threads=1", f"run_dir={run_dir}", *extra]
+    if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):  # an interrupted training run: continue it
+        cmd = [*cmd[:2], f"resume={run_dir}", "progress=false"]
     print("+", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     return run_dir
 
 
-def evaluate_planners(run_dir: str, args) -> list[dict]:
-    """Every planner x budget x seed on the run's model: one row each, with the returns per regime and corner."""
+def _study(run_dir: str, args, commit: str | None) -> dict:
+    """What makes a row reusable by a resumed benchmark: the model, the evaluation settings and the code."""
+    return {"run_dir": os.path.abspath(run_dir), "horizon": args.horizon, "regimes": list(args.regimes),
+            "episodes": args.episodes, "steps": args.steps, "eval_seed": args.eval_seed, "commit": commit}
+
+
+def load_rows(path: str) -> list[dict]:
+    """The rows a previous, interrupted start appended to ``path`` (a line cut short by the interruption is
+    skipped)."""
+    rows = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue
+    return rows
+
+
+def evaluate_planners(run_dir: str, args, rows_file: str | None = None, commit: str | None = None) -> list[dict]:
+    """Every planner x budget x seed on the run's model: one row each, with the returns per regime and corner.
+
+    With ``rows_file``, each row is appended to it as it is made, and the rows already there for the same study
+    (:func:`_study`: the run, the evaluation settings and ``commit``) are reused instead of evaluated again."""
+    study = _study(run_dir, args, commit)
+    done = {(r["planner"], r["budget"], r["seed"]): r for r in load_rows(rows_file or "") if r.get("study") == study}
     run = load_run(run_dir)
     cfg, task, parts = run.cfg, run.task, run.parts
     particles = int(cfg["planner"]["particles"])
@@ -105,6 +138,9 @@ def evaluate_planners(run_dir: str, args) -> list[dict]:
             continue
         for budget in args.budgets:
             for seed in args.seeds:
+                if (kind, budget, seed) in done:
+                    rows.append(done[kind, budget, seed])
+                    continue
                 planner, cost = make_planner(kind, model_env, budget, args.horizon, particles, seed)
                 start = time.time()
                 result = evaluate(env, layout, make_policy(parts.encoder, planner), seed=args.eval_seed + seed,
@@ -112,7 +148,10 @@ def evaluate_planners(run_dir: str, args) -> list[dict]:
                 rows.append({"task": task.name, "planner": kind, "budget": budget, "rows_per_decision": cost,
                              "seed": seed, "steps": steps, "seconds": round(time.time() - start, 1),
                              "returns": {r: {"mean": v["mean"], "corners": [c["mean"] for c in v["corners"]]}
-                                         for r, v in result.items()}})
+                                         for r, v in result.items()}, "study": study})
+                if rows_file:
+                    with open(rows_file, "a") as f:
+                        f.write(json.dumps(rows[-1]) + "\n")
                 print(json.dumps({k: rows[-1][k] for k in ("task", "planner", "rows_per_decision", "seed",
                                                            "seconds")}), flush=True)
     env.close()
@@ -159,7 +198,7 @@ def plot(summary: list[dict], path: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    start = time.time()
+    start, origin = time.time(), provenance()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="+", default=["pendulum", "halfcheetah"])
     parser.add_argument("--run-dirs", nargs="*", default=[], help="task=<run dir> (otherwise one is trained)")
@@ -181,14 +220,19 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     given = dict(item.split("=", 1) for item in args.run_dirs)
     rows, runs = [], {}
+    os.makedirs(args.work, exist_ok=True)
+    # the rows made so far, so that an interrupted benchmark started again with the same command continues
+    rows_file = os.path.join(args.work, os.path.basename(os.path.splitext(args.out)[0]) + ".rows.jsonl")
+    commit = None if origin["git_dirty"] else origin["commit"]  # rows of a changed tree are never reused
     for task in args.tasks:
         runs[task] = given.get(task) or train_run(task, args.method, args.train_preset, args.work,
                                                   args.train_override)
-        rows += evaluate_planners(runs[task], args)
+        rows += evaluate_planners(runs[task], args, rows_file, commit)
     summary = summarize(rows)
     figure = os.path.splitext(args.out)[0] + ".png"
     plot(summary, figure)
-    result = {"metadata": run_metadata(sys.argv if argv is None else ["benchmarks/planner_quality.py", *argv], start),
+    result = {"metadata": run_metadata(sys.argv if argv is None else ["benchmarks/planner_quality.py", *argv], start,
+                                       origin),
               "runs": runs, "horizon": args.horizon, "regimes": args.regimes, "episodes_per_corner": args.episodes,
               "summary": summary, "rows": rows, "figure": os.path.basename(figure)}
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

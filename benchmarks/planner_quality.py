@@ -12,7 +12,8 @@ a budget ``R``:
 - ``rs``: ``R / H`` candidates;
 - ``cem``: 3 iterations of ``R / (3 H)`` candidates, the top fifth as elites (the ``cpu`` preset's shape);
 - ``icem``: 3 iterations with iCEM's population decay (1.25) and kept elites, the first population sized so that
-  the three populations together are ``R / H``;
+  the three populations together are ``R / H``, colored noise of exponent ``--icem-beta`` (iCEM's is per task:
+  0.25 for HalfCheetah running in its authors' settings; the default 2 is ``ICEMPlanner``'s, mbrl-lib's);
 - ``mppi``: ``R / H`` candidates, one update per real step (the warm start carries the plan over).
 
 Written: ``--out`` (JSON: per task, planner, budget, seed and corner the returns, with the exact rows per decision;
@@ -60,7 +61,7 @@ PLANNERS = ("rs", "cem", "icem", "mppi")
 ICEM_DECAY = 1.25
 
 
-def make_planner(kind: str, env, budget: int, horizon: int, particles: int, seed: int):
+def make_planner(kind: str, env, budget: int, horizon: int, particles: int, seed: int, icem_beta: float = 2.0):
     """The planner ``kind`` spending about ``budget`` model rows per decision (module docstring); returns it with the
     rows one decision actually costs."""
     per_step = max(budget // (horizon * particles), 1)  # candidate-steps of the whole decision
@@ -76,7 +77,8 @@ def make_planner(kind: str, env, budget: int, horizon: int, particles: int, seed
     if kind == "icem":
         shares = sum(ICEM_DECAY ** -i for i in range(3))
         n = max(round(per_step / shares), 5)
-        planner = ICEMPlanner(env, optim_steps=3, num_candidates=n, top_k=max(n // 5, 1), **common)
+        planner = ICEMPlanner(env, optim_steps=3, num_candidates=n, top_k=max(n // 5, 1), noise_beta=icem_beta,
+                              **common)
         rows = sum(planner.population(i) for i in range(3)) + planner.num_kept * 2 + 1  # kept elites, the mean
         return planner, rows * horizon * particles
     raise ValueError(f"unknown planner {kind!r}; valid planners: {', '.join(PLANNERS)}")
@@ -100,7 +102,8 @@ def train_run(task: str, method: str, preset: str, work: str, extra: list[str]) 
 def _study(run_dir: str, args, commit: str | None) -> dict:
     """What makes a row reusable by a resumed benchmark: the model, the evaluation settings and the code."""
     return {"run_dir": os.path.abspath(run_dir), "horizon": args.horizon, "regimes": list(args.regimes),
-            "episodes": args.episodes, "steps": args.steps, "eval_seed": args.eval_seed, "commit": commit}
+            "episodes": args.episodes, "steps": args.steps, "eval_seed": args.eval_seed, "icem_beta": args.icem_beta,
+            "commit": commit}
 
 
 def load_rows(path: str) -> list[dict]:
@@ -141,7 +144,7 @@ def evaluate_planners(run_dir: str, args, rows_file: str | None = None, commit: 
                 if (kind, budget, seed) in done:
                     rows.append(done[kind, budget, seed])
                     continue
-                planner, cost = make_planner(kind, model_env, budget, args.horizon, particles, seed)
+                planner, cost = make_planner(kind, model_env, budget, args.horizon, particles, seed, args.icem_beta)
                 start = time.time()
                 result = evaluate(env, layout, make_policy(parts.encoder, planner), seed=args.eval_seed + seed,
                                   max_steps=steps)
@@ -209,6 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--planners", nargs="+", default=list(PLANNERS), choices=PLANNERS)
     parser.add_argument("--budgets", type=int, nargs="+", default=[4500, 9000, 18000, 30000])
     parser.add_argument("--horizon", type=int, default=15)
+    parser.add_argument("--icem-beta", type=float, default=2.0, help="iCEM's colored-noise exponent")
     parser.add_argument("--regimes", nargs="+", default=["train", "moderate"])
     parser.add_argument("--episodes", type=int, default=1, help="episodes per corner and seed")
     parser.add_argument("--steps", type=int, default=None, help="cut episodes here (default: the task's length)")
@@ -233,7 +237,8 @@ def main(argv: list[str] | None = None) -> dict:
     plot(summary, figure)
     result = {"metadata": run_metadata(sys.argv if argv is None else ["benchmarks/planner_quality.py", *argv], start,
                                        origin),
-              "runs": runs, "horizon": args.horizon, "regimes": args.regimes, "episodes_per_corner": args.episodes,
+              "runs": runs, "horizon": args.horizon, "icem_beta": args.icem_beta, "regimes": args.regimes,
+              "episodes_per_corner": args.episodes,
               "summary": summary, "rows": rows, "figure": os.path.basename(figure)}
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:

@@ -54,3 +54,13 @@ def test_planner_quality_continues_from_the_rows_already_made(tmp_path, monkeypa
     evaluated.clear()
     quality.main([*command, "--seeds", "0"])
     assert evaluated == ["rs", "cem"]  # a tree with changes reuses nothing
+
+
+def test_icem_gets_the_noise_exponent_it_is_given():
+    from torchrl_cadm.planners import DynamicsModelEnv
+    from torchrl_cadm.planners.toy_problems import LinearModel, PointMass
+
+    quality = load_benchmark("planner_quality")
+    env = DynamicsModelEnv(LinearModel(1, dt=0.5), PointMass(1, target=0.25))
+    assert quality.make_planner("icem", env, 600, 5, 1, 0)[0].noise_beta == 2.0  # ICEMPlanner's default
+    assert quality.make_planner("icem", env, 600, 5, 1, 0, icem_beta=0.25)[0].noise_beta == 0.25

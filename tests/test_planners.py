@@ -372,7 +372,7 @@ def test_planner_speed_benchmark_smoke(tmp_path, planner):
 
     out = tmp_path / "speed.json"
     results = planner_speed.main(["--envs", "2", "--candidates", "8", "--elites", "2", "--horizon", "2",
-                                  "--iterations", "1", "--repeats", "1", "--hidden", "8", "--out", str(out),
+                                  "--iterations", "1", "--repeats", "3", "--hidden", "8", "--out", str(out),
                                   "--planner", planner, "--threads", "1"])
     assert [(r["config"], r["planner"]) for r in results] == [("vanilla_cadm", planner), ("pets_cadm", planner)]
     saved = json.loads(out.read_text())

@@ -27,6 +27,11 @@ the run time that 5M frames (the paper's budget) would take at the measured rate
     python benchmarks/ppo_speed.py --tasks pendulum,halfcheetah --frames 100000 --repeats 3 \\
         --out benchmarks/results/ppo_speed.json
     python benchmarks/ppo_speed.py --tasks pendulum --methods ppo,stacked_ppo,ppo_pc,ppo_ep --frames 40000
+    python benchmarks/ppo_speed.py --distributions tanh_normal,normal   # also the original's unsquashed Gaussian
+
+``--distributions`` runs each method with each ``networks.distribution``; a method under a distribution other than
+the default ``tanh_normal`` is reported as ``<method>[<distribution>]`` (``normal``: SB3's and the original's
+Gaussian, clipped by the env, so both libraries compute the same kind of policy).
 
 PPO + CaDM needs a ``cadm_vanilla`` run of the task: ``--cadm-run-dir``; without it ``ppo_cadm`` is left out
 with a note in the results.
@@ -51,6 +56,7 @@ sys.path.insert(0, str(HERE))
 from _meta import finish  # noqa: E402
 
 from torchrl_cadm.metadata import provenance  # noqa: E402
+from torchrl_cadm.modelfree.policies import DISTRIBUTIONS  # noqa: E402
 
 PAPER_FRAMES = 5_000_000
 
@@ -147,6 +153,11 @@ def _rates(run: dict) -> dict:
             "update_frames_per_s": run["frames"] / run["update_s"]}
 
 
+def _variant(method: str, distribution: str) -> str:
+    """The name a method's row has under ``distribution`` (the default one keeps the method's name)."""
+    return method if distribution == DISTRIBUTIONS[0] else f"{method}[{distribution}]"
+
+
 def _median(rows: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in rows)
 
@@ -161,6 +172,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cadm-run-dir", default=None, help="a cadm_vanilla run of the task, for ppo_cadm")
+    parser.add_argument("--distributions", default="tanh_normal",
+                        help="networks.distribution values to run each method with, comma-separated")
     parser.add_argument("--eval", action="store_true", help="also time vanilla PPO with the recipe's evaluation")
     parser.add_argument("--out", default=None, help="results JSON (default: print only)")
     args = parser.parse_args(argv)
@@ -174,19 +187,25 @@ def main(argv: list[str] | None = None) -> dict:
     if "ppo_cadm" in methods and not args.cadm_run_dir:
         methods.remove("ppo_cadm")
         notes.append("ppo_cadm left out: no --cadm-run-dir")
+    distributions = [d for d in args.distributions.split(",") if d]
+    unknown = sorted(set(distributions) - set(DISTRIBUTIONS))
+    if unknown:
+        raise SystemExit(f"unknown --distributions {unknown}; valid choices: {', '.join(DISTRIBUTIONS)}")
+    variants = {_variant(m, d): (m, d) for m in methods for d in distributions}
     out = {"settings": SETTINGS, "sb3_version": stable_baselines3.__version__, "notes": notes, "tasks": {},
            "load_average_at_start": os.getloadavg()}  # other jobs on the machine (the ratios are within rounds)
     for task_name in args.tasks.split(","):
-        rounds: dict[str, list[dict]] = {"sb3": [], **{m: [] for m in methods}}
+        rounds: dict[str, list[dict]] = {"sb3": [], **{v: [] for v in variants}}
         for r in range(args.repeats):
             sb3 = _sb3(task_name, args.frames, args.seed)
             rounds["sb3"].append({**sb3, **_rates(sb3)})
-            for method in methods:
-                extra = [f"context.cadm_run_dir={args.cadm_run_dir}"] if method == "ppo_cadm" else []
+            for name, (method, distribution) in variants.items():
+                extra = [f"networks.distribution={distribution}",
+                         *([f"context.cadm_run_dir={args.cadm_run_dir}"] if method == "ppo_cadm" else [])]
                 run = _ours(method, task_name, args.frames, args.seed, extra, evaluate=False)
                 row = {**run, **_rates(run)}
                 row["ratio_to_sb3"] = row["frames_per_s"] / rounds["sb3"][-1]["frames_per_s"]
-                rounds[method].append(row)
+                rounds[name].append(row)
             print(json.dumps({"task": task_name, "round": r, **{k: round(v[-1]["frames_per_s"]) for k, v in
                                                                   rounds.items()}}), flush=True)
         summary = {}

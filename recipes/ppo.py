@@ -26,6 +26,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_cadm.envs import episode_steps, get_task, make_env
 from torchrl_cadm.modelfree import build_ppo, encoder_run
+from torchrl_cadm.modelfree.policies import clips_actions
 from torchrl_cadm.modelfree.ppo import PPO, EpisodeReturns, update
 from torchrl_cadm.training import evaluate, make_eval_env
 from torchrl_cadm.training.cli import hydra_main
@@ -72,14 +73,15 @@ def main(cfg=None, *, argv=None, explicit=None, hooks=(), verbose=True) -> dict:
                                     **({"probe_curve": probe_curve} if probe_curve else {})})
 
         steps = episode_steps(task, e["max_episode_steps"])
-        primer = getattr(parts["conditioning"], "make_tensordict_primer", None)  # PPO + PC / EP carry state
-        transforms = (lambda: [primer()]) if primer is not None else None
+        transforms = parts["env_transforms"]  # PPO + PC / EP's state primer
+        clip = clips_actions(task, cfg["networks"]["distribution"])  # a Gaussian actor's samples leave the bounds
         env = prepare_env(make_env(task, "train", num_envs=e["num_envs"], seed=cfg["seed"], device=cfg["device"],
-                                   history_length=e["history_length"]), steps, transforms)
+                                   history_length=e["history_length"], clip_actions=clip), steps, transforms)
         eval_env, layout = None, None
         if ev["episodes_per_corner"] > 0:
             eval_env, layout = make_eval_env(task, ev["regimes"], ev["episodes_per_corner"],
-                                             history_length=e["history_length"], device=cfg["device"])
+                                             history_length=e["history_length"], device=cfg["device"],
+                                             clip_actions=clip)
             eval_env = prepare_env(eval_env, steps, transforms)
         run.close_at_end(env, eval_env)
         fpb, total = c["frames_per_batch"], c["total_frames"]

@@ -15,7 +15,10 @@ from pathlib import Path
 
 import pytest
 
+from torchrl_cadm.modelfree.config import PPO_ADDED_KEYS  # PPO keys added since the snapshot
 from torchrl_cadm.training.config import ADDED_KEYS, RENAMED_KEYS  # keys renamed / added since the snapshot
+
+ADDED = {"model_based": ADDED_KEYS, "ppo": PPO_ADDED_KEYS}
 
 DATA = Path(__file__).resolve().parent / "data"
 
@@ -74,11 +77,11 @@ def rename_text(text: str, renamed=None) -> str:
 
 
 def add_keys(cfg: dict, added=None) -> dict:
-    """A model-based ``cfg`` with each dotted key of ``added`` (default :data:`ADDED_KEYS`) it lacks set to its
-    value (a PPO config, without a ``planner`` group, is returned as it is)."""
+    """``cfg`` with each dotted key of ``added`` (default :data:`ADDED_KEYS`, the model-based ones) it lacks set to
+    its value (a model-based config without a ``planner`` group, an invalid one, is returned as it is)."""
     added = ADDED_KEYS if added is None else added
     out = json.loads(json.dumps(cfg))
-    if not isinstance(out.get("planner"), dict):
+    if added is ADDED_KEYS and not isinstance(out.get("planner"), dict):
         return out
     for key, value in added.items():
         group, leaf = key.split(".")
@@ -97,13 +100,13 @@ def add_key_names(text: str, added=None) -> str:
     return match[1] + ", ".join(sorted(leaves))
 
 
-def _renamed_outcome(outcome: dict) -> dict:
+def _renamed_outcome(outcome: dict, kind: str) -> dict:
     out = {}
     for key, value in outcome.items():
         if key == "config":
-            out[key] = add_keys(rename_keys(value))
+            out[key] = add_keys(rename_keys(value), ADDED[kind])
         elif key == "error":
-            out[key] = add_key_names(rename_text(value))
+            out[key] = add_key_names(rename_text(value), ADDED[kind])
         else:
             out[key] = [rename_text(v) for v in value]
     return out
@@ -127,7 +130,7 @@ def _options_unordered(outcome: dict) -> dict:
 def test_config_resolves_as_in_the_snapshot(kind, name):
     """A config resolves to the snapshot's values and departures, or fails with the snapshot's message."""
     case = SNAPSHOT[kind][name]
-    expected = _renamed_outcome({k: v for k, v in case.items() if k != "input"})
+    expected = _renamed_outcome({k: v for k, v in case.items() if k != "input"}, kind)
     got = json.loads(json.dumps(GENERATOR.OUTCOMES[kind](rename_keys(case["input"]))))
     assert _options_unordered(got) == _options_unordered(expected)
 

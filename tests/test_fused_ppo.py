@@ -13,19 +13,25 @@ from torchrl_cadm.envs import get_task, make_env
 from torchrl_cadm.modelfree import build_ppo
 from torchrl_cadm.modelfree.config import resolve_ppo_config
 from torchrl_cadm.modelfree.fused import FusedActor, FusedClipPPOLoss, minibatches
+from torchrl_cadm.modelfree.policies import clips_actions
 from torchrl_cadm.modelfree.ppo import noise_reuse
 from torchrl_cadm.modules import ContextEncoder
+from torchrl_cadm.training.collection import append_transforms
 
 METHODS = ["ppo", "stacked_ppo", "ppo_cadm", "ppo_pc"]
 LOSS_KWARGS = {"clip_epsilon": 0.2, "entropy_coeff": 0.01, "critic_coeff": 0.25, "loss_critic_type": "l2",
                "normalize_advantage": True, "clip_value": True}
 
 
-def _parts(method: str, task_name: str, monkeypatch, tmp_path):
+#: (task, action distribution): both continuous distributions, and the categorical of a discrete task
+TASKS = [("pendulum", "tanh_normal"), ("pendulum", "normal"), ("cartpole", "tanh_normal")]
+
+
+def _parts(method: str, task_name: str, monkeypatch, tmp_path, distribution: str = "tanh_normal"):
     task = get_task(task_name)
     cfg = resolve_ppo_config({"method": method, "env": {"task": task_name, "num_envs": 3, "history_length": 4},
                               "collector": {"frames_per_batch": 60},
-                              "networks": {"hidden": [16, 16]},
+                              "networks": {"hidden": [16, 16], "distribution": distribution},
                               "context": {"pc_hidden": [16], "pc_latent_dim": 3, "ep_probe_frames": 120,
                                           "ep_model_hidden": [16],
                                           "cadm_run_dir": str(tmp_path) if method == "ppo_cadm" else None}})
@@ -38,10 +44,9 @@ def _parts(method: str, task_name: str, monkeypatch, tmp_path):
 
 def _collect(cfg, task, parts, frames: int = 60):
     """A collected ``[num_envs, T]`` batch, the normalizers moved by it (so that none is the identity)."""
-    env = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=1, history_length=cfg["env"]["history_length"])
-    primer = getattr(parts["conditioning"], "make_tensordict_primer", None)
-    if primer is not None:
-        env = env.append_transform(primer())
+    env = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=1, history_length=cfg["env"]["history_length"],
+                   clip_actions=clips_actions(task, cfg["networks"]["distribution"]))
+    env = append_transforms(env, parts["env_transforms"])
     collector = Collector(env, parts["actor"], frames_per_batch=frames, total_frames=frames)
     data = next(iter(collector))
     collector.shutdown()
@@ -57,10 +62,10 @@ def _batch(cfg, task, parts, frames: int = 60):
     return data.reshape(-1).exclude("next")
 
 
-@pytest.mark.parametrize("task_name", ["pendulum", "cartpole"])
+@pytest.mark.parametrize("task_name, distribution", TASKS)
 @pytest.mark.parametrize("method", METHODS)
-def test_fused_loss_and_gradients_equal_clip_ppo_loss(method, task_name, monkeypatch, tmp_path):
-    cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path)
+def test_fused_loss_and_gradients_equal_clip_ppo_loss(method, task_name, distribution, monkeypatch, tmp_path):
+    cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path, distribution)
     flat = _batch(cfg, task, parts)
     actor, critic, cond = parts["actor"], parts["critic"], parts["conditioning"]
     with torch.no_grad():  # the policy moved since it collected: ratios away from 1, some clipped
@@ -94,22 +99,20 @@ def test_fused_loss_and_gradients_equal_clip_ppo_loss(method, task_name, monkeyp
     assert torch.equal(rng0, rng1)  # the same random numbers were drawn (the entropy's sample)
 
 
-@pytest.mark.parametrize("task_name", ["pendulum", "cartpole"])
+@pytest.mark.parametrize("task_name, distribution", TASKS)
 @pytest.mark.parametrize("method", [*METHODS, "ppo_ep"])
-def test_fused_actor_collects_what_the_actor_collects(method, task_name, monkeypatch, tmp_path):
+def test_fused_actor_collects_what_the_actor_collects(method, task_name, distribution, monkeypatch, tmp_path):
     from torchrl_cadm.modelfree.probing import ProbingPolicy
 
-    cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path)
+    cfg, task, parts = _parts(method, task_name, monkeypatch, tmp_path, distribution)
     _batch(cfg, task, parts)  # normalizers moved
     policies = (parts["actor"], FusedActor(parts["actor"]))
     if method == "ppo_ep":  # the probe acts for the first K steps of each episode
         policies = tuple(ProbingPolicy(p, parts["conditioning"]) for p in policies)
     data = []
     for policy in policies:
-        env = make_env(task, "train", num_envs=3, seed=5, history_length=4)
-        primer = getattr(parts["conditioning"], "make_tensordict_primer", None)
-        if primer is not None:
-            env = env.append_transform(primer())
+        env = make_env(task, "train", num_envs=3, seed=5, history_length=4, clip_actions=clips_actions(task, distribution))
+        env = append_transforms(env, parts["env_transforms"])
         torch.manual_seed(11)
         collector = Collector(env, policy, frames_per_batch=45, total_frames=45)
         data.append(next(iter(collector)))
@@ -222,3 +225,37 @@ def test_the_fused_update_equals_the_update_on_torchrl_modules(method, monkeypat
     assert log0 == log1
     assert state0.keys() == state1.keys() and all(torch.equal(state0[k], state1[k]) for k in state0)
     assert torch.equal(rng0, rng1)
+
+
+def test_a_gaussian_actor_keeps_its_sample_and_the_simulator_gets_it_clipped(monkeypatch, tmp_path):
+    """``networks.distribution=normal``: the data holds the unsquashed sample (the loss's log-probability is of it),
+    the env's history (what the simulator ran) holds the sample clipped into the bounds, and the rewards are those
+    of the clipped actions replayed on the bare env."""
+    cfg, task, parts = _parts("ppo", "pendulum", monkeypatch, tmp_path, "normal")
+    data = _collect(cfg, task, parts)
+    action, executed = data["action"], data["next", "history", "action"][..., -1, :]
+    assert bool((action.abs() > 1).any())  # unit scale at init: a third of the samples leave [-1, 1]
+    assert torch.equal(executed, action.clamp(-1, 1))
+    bare = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=1, history_length=4)
+    td = bare.reset()
+    rewards = []
+    for t in range(data.shape[1]):
+        td["action"] = action[:, t].clamp(-1, 1)
+        td = bare.step(td)
+        rewards.append(td["next", "reward"])
+        td = bare.step_mdp(td)
+    assert torch.equal(torch.stack(rewards, 1), data["next", "reward"])
+
+
+def test_the_action_distribution_and_the_action_clip_are_validated():
+    from torchrl_cadm.modelfree.policies import make_actor
+
+    with pytest.raises(ValueError, match="networks.distribution.*valid choices: tanh_normal, normal"):
+        resolve_ppo_config({"networks": {"distribution": "beta"}})
+    with pytest.raises(ValueError, match="valid choices: tanh_normal, normal"):
+        make_actor(get_task("pendulum"), 3, distribution="gaussian")
+    assert not clips_actions(get_task("cartpole"), "normal")  # a categorical actor's actions are never clipped
+    with pytest.raises(ValueError, match="clip_actions=True needs backend 'fused'"):
+        make_env("pendulum", backend="serial", clip_actions=True)
+    with pytest.raises(ValueError, match="clip_actions is for continuous actions"):
+        make_env("cartpole", clip_actions=True)

@@ -13,7 +13,7 @@ from torchrl_cadm.envs.task import Task, check_regime, get_task
 
 def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | None = 0,
              device: str | torch.device = "cpu", history_length: int = 10, parallel: bool = False, *,
-             mp_start_method: str | None = None, backend: str | None = None) -> EnvBase:
+             mp_start_method: str | None = None, backend: str | None = None, clip_actions: bool = False) -> EnvBase:
     """Build the batched env of a task: ``num_envs`` randomized workers, history, step counting.
 
     Layout (``backend="serial"`` / ``"parallel"``, :func:`~torchrl_cadm.envs.serial.make_serial_env`):
@@ -40,10 +40,13 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
             (``"fork"`` starts much faster than TorchRL's default ``"spawn"``); ignored for serial envs.
         backend: ``"serial"``, ``"parallel"`` or ``"fused"``. ``None`` (default): ``"parallel"`` if
             ``parallel``, else :func:`default_backend` (``"fused"`` wherever supported).
+        clip_actions: clip the actions into the task's bounds before the simulators run them (a Gaussian
+            policy's samples; the collected data keeps the policy's action); fused backend only.
 
     Raises:
         ValueError: unknown task or regime (listing the valid ones), bad ``num_envs`` or ``history_length``,
-            unknown ``backend``, ``backend`` contradicting ``parallel=True``, ``"fused"`` for an unsupported task.
+            unknown ``backend``, ``backend`` contradicting ``parallel=True``, ``"fused"`` for an unsupported task,
+            ``clip_actions`` on another backend or a discrete task.
 
     Example:
         >>> env = make_env("cartpole", "train", num_envs=2, seed=0, history_length=5)
@@ -61,8 +64,11 @@ def make_env(task: Task | str, regime="train", num_envs: int = 1, seed: int | No
     if isinstance(history_length, bool) or not isinstance(history_length, int) or history_length < 0:
         raise ValueError(f"history_length must be an int >= 0, got {history_length!r}")
     backend = _check_backend(backend, parallel, task)
+    if clip_actions and backend != "fused":
+        raise ValueError(f"clip_actions=True needs backend 'fused' (backend {backend!r} has no action clip)")
     if backend == "fused":
-        env = FusedTaskEnv(task, regime, num_envs, device=device, history_length=history_length)
+        env = FusedTaskEnv(task, regime, num_envs, device=device, history_length=history_length,
+                           clip_actions=clip_actions)
     else:
         env = make_serial_env(task, regime, num_envs, device, history_length, parallel=backend == "parallel",
                               mp_start_method=mp_start_method)

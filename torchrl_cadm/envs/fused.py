@@ -69,6 +69,9 @@ class FusedTaskEnv(EnvBase):
             corner each, ``[[corner_a], [corner_b], ...]``): simulator ``i`` draws its physics from
             ``corners_per_env[i]`` instead of ``regime`` (``regime`` then only names the env), as a
             ``SerialEnv`` of ``make_single_env(task, corners_per_env[i])`` would.
+        clip_actions: clip every action into the task's bounds before the simulators and the history see it
+            (a Gaussian policy's samples leave the bounds); the input tensordict keeps the action it was given.
+            Continuous tasks only; the serial backend has no such option.
 
     Attributes:
         max_steps: the truncation limit (``task.episode_length``; may be changed between episodes).
@@ -76,7 +79,8 @@ class FusedTaskEnv(EnvBase):
 
     Raises:
         ValueError: unknown task or regime, a task :meth:`supports` refuses, bad ``num_envs`` /
-            ``history_length``, ``corners_per_env`` not of length ``num_envs``.
+            ``history_length``, ``corners_per_env`` not of length ``num_envs``, ``clip_actions`` on a discrete
+            task.
 
     Example:
         >>> env = FusedTaskEnv("pendulum", "train", num_envs=3, history_length=4)
@@ -87,7 +91,8 @@ class FusedTaskEnv(EnvBase):
     """
 
     def __init__(self, task: Task | str, regime="train", num_envs: int = 1, *,
-                 device: str | torch.device = "cpu", history_length: int = 10, corners_per_env=None):
+                 device: str | torch.device = "cpu", history_length: int = 10, corners_per_env=None,
+                 clip_actions: bool = False):
         task = get_task(task)
         if not self.supports(task):
             raise ValueError(
@@ -115,6 +120,12 @@ class FusedTaskEnv(EnvBase):
         self.num_unstable = 0
         self._on_cpu = self.device is None or self.device.type == "cpu"
         self._copy_specs(regime)
+        self._action_bounds = None
+        if clip_actions:
+            if task.discrete:
+                raise ValueError(f"clip_actions is for continuous actions; {task.name!r} has discrete ones")
+            space = self.full_action_spec[self.action_key].space
+            self._action_bounds = (space.low, space.high)
         # the bare TorchRL wrappers are kept as handles (what task.set_physics / np_random / unstable take);
         # their simulators (gymnasium envs, dm_control suite envs) are stepped directly by the stepper
         self._handles = [task.make_base_env() for _ in range(num_envs)]
@@ -280,6 +291,8 @@ class FusedTaskEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n, task = self.num_envs, self.task
         action = tensordict._get_str("action", NO_DEFAULT)
+        if self._action_bounds is not None:
+            action = action.clamp(*self._action_bounds)
         commands = _np(action)
         if task.discrete:
             commands = commands.argmax(-1)

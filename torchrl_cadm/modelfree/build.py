@@ -115,7 +115,9 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
         verbose: print the probe's progress.
 
     Returns:
-        ``{"conditioning", "actor", "critic", "advantage", "loss", "policy", "probe_log"}``; ``policy`` is what
+        ``{"conditioning", "actor", "critic", "advantage", "loss", "policy", "probe_log", "reward_scaler",
+        "env_transforms"}``; ``env_transforms()`` gives fresh transforms every env of the run needs (PPO + PC / EP's
+        state primer); ``policy`` is what
         collects and is evaluated (the actor, or for ``ppo_ep`` the probe-then-actor
         :class:`~torchrl_cadm.modelfree.probing.ProbingPolicy`); ``probe_log`` is phase 1's per-batch log (``ppo_ep``). The collecting policy runs the actor on plain tensors
         (:class:`~torchrl_cadm.modelfree.fused.FusedActor`: the actor's values, bit for bit).
@@ -127,7 +129,8 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
     conditioning = make_conditioning(cfg["method"], task, history_length=cfg["env"]["history_length"],
                                      encoder=encoder, normalize=bool(cfg["networks"]["normalize_observations"]),
                                      latent_dim=ctx["pc_latent_dim"], hidden=tuple(ctx["pc_hidden"]))
-    actor, critic = make_ppo_modules(task, conditioning, hidden=tuple(cfg["networks"]["hidden"]))
+    actor, critic = make_ppo_modules(task, conditioning, hidden=tuple(cfg["networks"]["hidden"]),
+                                     distribution=cfg["networks"]["distribution"])
     actor.to(cfg["device"])
     critic.to(cfg["device"])
     policy, probe_log = FusedActor(actor), None
@@ -142,8 +145,13 @@ def build_ppo(cfg: Mapping, task, *, train_probe: bool = True, verbose: bool = F
                        normalize_advantage=bool(lo["normalize_advantage"]),
                        clip_value=bool(lo["clip_value"]))
     scaler = RewardScaler(cfg["env"]["num_envs"], lo["gamma"], enabled=bool(lo["scale_rewards"]))
+    primer = getattr(conditioning, "make_tensordict_primer", None)  # PPO + PC / EP carry state across steps
+
+    def env_transforms() -> list:
+        return [primer()] if primer is not None else []
+
     return {"conditioning": conditioning, "actor": actor, "critic": critic, "advantage": advantage, "loss": loss,
-            "policy": policy, "probe_log": probe_log, "reward_scaler": scaler}
+            "policy": policy, "probe_log": probe_log, "reward_scaler": scaler, "env_transforms": env_transforms}
 
 
 def encoder_run(cfg: Mapping) -> dict | None:

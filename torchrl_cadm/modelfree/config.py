@@ -23,11 +23,16 @@ from omegaconf import OmegaConf
 
 from torchrl_cadm import conf
 from torchrl_cadm.modelfree.conditioning import CONDITIONINGS
+from torchrl_cadm.modelfree.policies import DISTRIBUTIONS
 from torchrl_cadm.training.config import LOGGERS, check_keys
 
 #: the row of each method in the paper's Table 2
 METHOD_LABELS = {"ppo": "Vanilla PPO", "stacked_ppo": "Stacked PPO", "ppo_cadm": "PPO + CaDM", "ppo_pc": "PPO + PC",
                  "ppo_ep": "PPO + EP"}
+
+#: keys added since the first PPO runs, with the value those runs used (a saved config without one resolves to it:
+#: the defaults fill every key a config lacks)
+PPO_ADDED_KEYS = {"networks.distribution": "tanh_normal"}
 
 # the paper's protocol (supplementary "Training Details"), where it says something
 _PAPER = {
@@ -127,6 +132,8 @@ def validate_ppo_config(cfg: Mapping) -> None:
     hidden = cfg["networks"]["hidden"]
     _require(isinstance(hidden, (list, tuple)) and len(hidden) > 0 and all(isinstance(h, int) and h > 0 for h in
              hidden), f"networks.hidden must be a non-empty list of positive integers, got {hidden!r}")
+    _require(cfg["networks"]["distribution"] in DISTRIBUTIONS, f"unknown networks.distribution "
+             f"{cfg['networks']['distribution']!r}; valid choices: {', '.join(DISTRIBUTIONS)}")
     _int_at_least(ctx["pc_latent_dim"], "context.pc_latent_dim")
     _require(float(ctx["pc_beta"]) >= 0, f"context.pc_beta must be >= 0, got {ctx['pc_beta']!r}")
     _int_at_least(ctx["ep_probe_frames"], "context.ep_probe_frames")

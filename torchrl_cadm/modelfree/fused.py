@@ -17,9 +17,10 @@ losses and gradients (``tests/test_fused_ppo.py`` checks each conditioning again
   clipped value loss computed from the networks directly (TorchRL's own helpers for the advantage normalization,
   the value clipping and the reduction).
 - :func:`tanh_normal_log_prob` / :func:`tanh_normal_rsample_and_log_prob`: ``TanhNormal`` over ``[-1, 1]`` (every
-  continuous task here) as the operations its ``TransformedDistribution`` runs, without building the distribution
-  (any other distribution, e.g. CartPole's ``OneHotCategorical``, is built and called as TorchRL does); the networks
-  run as plain ``F.linear`` / ``tanh`` chains (:func:`_plain_layers`).
+  continuous task here) as the operations its ``TransformedDistribution`` runs, without building the distribution;
+  :func:`normal_rsample_and_log_prob` / :func:`normal_entropy` the same for the unsquashed ``IndependentNormal``
+  (``networks.distribution=normal``); any other distribution (e.g. CartPole's ``OneHotCategorical``) is built and
+  called as TorchRL does. The networks run as plain ``F.linear`` / ``tanh`` chains (:func:`_plain_layers`).
 - :func:`minibatches`: the minibatches TorchRL's ``SamplerWithoutReplacement`` would draw from a replay buffer
   holding the batch, drawn from the same random stream, without the buffer.
 
@@ -39,7 +40,7 @@ from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 from torch.distributions.utils import _standard_normal
 from torch.nn import functional as F
-from torchrl.modules import MLP, TanhNormal
+from torchrl.modules import MLP, IndependentNormal, TanhNormal
 from torchrl.modules.distributions.utils import safeatanh_noeps, safetanh_noeps, sample_and_log_prob
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.common import AUTO_LOSS_MASK_KEYS
@@ -123,16 +124,34 @@ def tanh_normal_rsample_and_log_prob(loc: torch.Tensor, scale: torch.Tensor,
     return _safe_tanh(preimage), _normal_log_prob(loc, scale, preimage) - _tanh_log_det(preimage)
 
 
-def _is_unit_tanh_normal(dist_class, kwargs: dict) -> bool:
-    """A :class:`~torchrl.modules.TanhNormal` over ``[-1, 1]`` with a plain location (what the helpers above
-    compute)."""
-    if dist_class is not TanhNormal or kwargs.get("tanh_loc", False) or not kwargs.get("safe_tanh", True):
-        return False
+def normal_rsample_and_log_prob(loc: torch.Tensor, scale: torch.Tensor,
+                                sample_shape: torch.Size = torch.Size()) -> tuple[torch.Tensor, torch.Tensor]:
+    """``IndependentNormal(loc, scale)``'s ``rsample(sample_shape)`` and its log-probability, as TorchRL's
+    ``sample_and_log_prob`` computes them: the same draw from the global generator, the same operations."""
+    sample = loc + _standard_normal(sample_shape + loc.shape, dtype=loc.dtype, device=loc.device) * scale
+    return sample, _normal_log_prob(loc, scale, sample)
+
+
+def normal_entropy(scale: torch.Tensor) -> torch.Tensor:
+    """``IndependentNormal(loc, scale).entropy()`` (the closed form ``Normal.entropy`` sums over the action)."""
+    return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(scale)).sum(-1)
+
+
+def _fast_kind(dist_class, kwargs: dict) -> str | None:
+    """``"tanh_normal"`` for a :class:`~torchrl.modules.TanhNormal` over ``[-1, 1]`` with a plain location,
+    ``"normal"`` for an :class:`~torchrl.modules.IndependentNormal` with a plain location (what the helpers above
+    compute), else ``None`` (the distribution is built and called)."""
+    if kwargs.get("tanh_loc", False):
+        return None
+    if dist_class is IndependentNormal:
+        return "normal" if not set(kwargs) - {"tanh_loc", "upscale"} else None
+    if dist_class is not TanhNormal or not kwargs.get("safe_tanh", True):
+        return None
     if kwargs.get("event_dims") not in (None, 1) or set(kwargs) - {"low", "high", "tanh_loc", "safe_tanh",
                                                                      "event_dims", "upscale"}:
-        return False
+        return None
     low, high = torch.as_tensor(kwargs.get("low", -1.0)), torch.as_tensor(kwargs.get("high", 1.0))
-    return bool((low == -1.0).all() and (high == 1.0).all())
+    return "tanh_normal" if bool((low == -1.0).all() and (high == 1.0).all()) else None
 
 
 def _check_params(loc: torch.Tensor, scale: torch.Tensor) -> None:
@@ -178,7 +197,7 @@ class _ActorPieces:
         self.dist_keys = [k[-1] if isinstance(k, tuple) else k for k in prob.dist_keys]
         self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
         self.input_key = self.conditioning.key("policy_input")
-        self.unit_tanh_normal = _is_unit_tanh_normal(self.dist_class, self.dist_kwargs) and len(self.dist_keys) == 2
+        self.fast = _fast_kind(self.dist_class, self.dist_kwargs) if len(self.dist_keys) == 2 else None
 
     def params(self, x: torch.Tensor) -> tuple:
         out = self.network(x)
@@ -240,10 +259,11 @@ class FusedActor(TensorDictModuleBase):
         p = self._pieces
         x = p.conditioning.features(tensordict)
         params = p.params(x)
-        if p.unit_tanh_normal:
+        if p.fast is not None:
             loc, scale = p.loc_scale(params)
             _check_params(loc, scale)
-            action, log_prob = tanh_normal_rsample_and_log_prob(loc, scale)
+            draw = tanh_normal_rsample_and_log_prob if p.fast == "tanh_normal" else normal_rsample_and_log_prob
+            action, log_prob = draw(loc, scale)
         else:
             dist = p.dist(params)
             action, log_prob = sample_and_log_prob(dist, torch.Size(), reparameterize=dist.has_rsample)
@@ -313,10 +333,12 @@ class FusedClipPPOLoss(ClipPPOLoss):
         if prev_log_prob.requires_grad:
             raise RuntimeError(f"tensordict stored {keys.sample_log_prob} requires grad.")
         params = a.params(a.conditioning.features(tensordict))
-        if a.unit_tanh_normal:
+        if a.fast is not None:
             loc, scale = a.loc_scale(params)
             _check_params(loc, scale)
-            log_prob, dist = tanh_normal_log_prob(loc, scale, tensordict.get(keys.action)), None
+            action, dist = tensordict.get(keys.action), None
+            log_prob = (tanh_normal_log_prob(loc, scale, action) if a.fast == "tanh_normal"
+                        else _normal_log_prob(loc, scale, action))
         else:
             dist = a.dist(params)
             log_prob = dist.log_prob(tensordict.get(keys.action))
@@ -329,11 +351,13 @@ class FusedClipPPOLoss(ClipPPOLoss):
         gain = torch.stack([gain1, gain2], -1).min(dim=-1).values
         out = {"loss_objective": -gain, "clip_fraction": clip_fraction, "kl_approx": kl_approx.detach().mean()}
         if self.entropy_bonus:
-            if dist is None:  # ClipPPOLoss's estimate for a TanhNormal: minus the log-probability of one draw
+            if dist is not None:
+                entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
+            elif a.fast == "normal":
+                entropy = normal_entropy(scale).unsqueeze(-1)
+            else:  # ClipPPOLoss's estimate for a TanhNormal: minus the log-probability of one draw
                 draws = tanh_normal_rsample_and_log_prob(loc, scale, torch.Size((self.samples_mc_entropy,)))[1]
                 entropy = (-draws.mean(0)).unsqueeze(-1)
-            else:
-                entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
             out["entropy"] = entropy.detach().mean()
             out["loss_entropy"] = self._weighted_loss_entropy(entropy)
         if self._has_critic:

@@ -2,10 +2,14 @@
 
 The actor is a TorchRL :class:`~torchrl.modules.ProbabilisticActor`:
 
-- continuous actions: a :class:`~torchrl.modules.TanhNormal` squashed into the action bounds, with a
-  state-independent learned log-std (initialized at 0, as the original's ``logstd`` variable); the executed action
-  is the distribution's sample, so its log-probability is exact (the original used an unsquashed Gaussian whose
-  samples the env clipped: see ``docs/fidelity.md``);
+- continuous actions, ``distribution="tanh_normal"`` (the default): a :class:`~torchrl.modules.TanhNormal`
+  squashed into the action bounds, with a state-independent learned log-std (initialized at 0, as the original's
+  ``logstd`` variable); the executed action is the distribution's sample, so its log-probability is exact;
+- continuous actions, ``distribution="normal"``: the original's unsquashed diagonal Gaussian
+  (:class:`~torchrl.modules.IndependentNormal`, the same log-std), whose samples the env clips into the bounds
+  (:func:`clips_actions`: the data keeps the sample, the simulator and the history get the clipped action; see
+  ``docs/fidelity.md``, ``mf-1``). Its log-probability has no inverse tanh and its entropy a closed form, so the
+  update is cheaper;
 - discrete actions (``task.discrete``, e.g. CartPole): a :class:`~torchrl.modules.OneHotCategorical` over the
   logits (the env's one-hot action).
 
@@ -36,7 +40,11 @@ import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, IndependentNormal, OneHotCategorical, ProbabilisticActor, TanhNormal, ValueOperator
+
+#: the continuous action distributions of the PPO actor (``networks.distribution``)
+DISTRIBUTIONS = ("tanh_normal", "normal")
+
 
 
 def _mlp(in_dim: int, out_dim: int, hidden: Sequence[int], head_gain: float) -> MLP:
@@ -48,9 +56,23 @@ def _mlp(in_dim: int, out_dim: int, hidden: Sequence[int], head_gain: float) -> 
     return net
 
 
+def _check_distribution(distribution: str) -> None:
+    if distribution not in DISTRIBUTIONS:
+        raise ValueError(f"unknown action distribution {distribution!r}; valid choices: {', '.join(DISTRIBUTIONS)}")
+
+
+def _bounds(task) -> tuple[torch.Tensor, torch.Tensor]:
+    """The task's action bounds, one per action dimension (a task may give one scalar for all of them)."""
+    low = torch.broadcast_to(torch.as_tensor(task.action_low, dtype=torch.float32), (task.action_dim,)).clone()
+    high = torch.broadcast_to(torch.as_tensor(task.action_high, dtype=torch.float32), (task.action_dim,)).clone()
+    return low, high
+
+
 def make_actor(task, in_dim: int, *, hidden: Sequence[int] = (64, 64), in_key: NestedKey = "policy_input",
-               action_key: NestedKey = "action", conditioning: nn.Module | None = None) -> ProbabilisticActor:
-    """The PPO actor over ``in_key`` (``[*B, in_dim]``): TanhNormal (continuous) or OneHotCategorical (discrete).
+               action_key: NestedKey = "action", conditioning: nn.Module | None = None,
+               distribution: str = "tanh_normal") -> ProbabilisticActor:
+    """The PPO actor over ``in_key`` (``[*B, in_dim]``): TanhNormal or Normal (continuous), OneHotCategorical
+    (discrete).
 
     Args:
         task: the task (``discrete``, ``action_dim``, ``action_low`` / ``action_high``).
@@ -59,7 +81,13 @@ def make_actor(task, in_dim: int, *, hidden: Sequence[int] = (64, 64), in_key: N
         in_key: the policy-input key.
         action_key: where the action is written (its log-probability goes to ``action_log_prob``).
         conditioning: an optional TensorDict module run first (it writes ``in_key``).
+        distribution: ``"tanh_normal"`` or ``"normal"`` (continuous actions; a discrete task's actor is always
+            categorical). A ``"normal"`` actor's samples leave the bounds: see :func:`clips_actions`.
+
+    Raises:
+        ValueError: for an unknown ``distribution``.
     """
+    _check_distribution(distribution)
     if task.discrete:
         net = TensorDictModule(_mlp(in_dim, task.action_dim, hidden, 0.01), in_keys=[in_key], out_keys=["logits"])
         dist_keys, dist_cls, dist_kwargs = ["logits"], OneHotCategorical, {}
@@ -67,11 +95,12 @@ def make_actor(task, in_dim: int, *, hidden: Sequence[int] = (64, 64), in_key: N
         body = nn.Sequential(_mlp(in_dim, task.action_dim, hidden, 0.01),
                              AddStateIndependentNormalScale(task.action_dim))
         net = TensorDictModule(body, in_keys=[in_key], out_keys=["loc", "scale"])
-        # the task's bounds: one per action dimension, or one scalar for all of them
-        low = torch.broadcast_to(torch.as_tensor(task.action_low, dtype=torch.float32), (task.action_dim,)).clone()
-        high = torch.broadcast_to(torch.as_tensor(task.action_high, dtype=torch.float32), (task.action_dim,)).clone()
-        dist_keys, dist_cls = ["loc", "scale"], TanhNormal
-        dist_kwargs = {"low": low, "high": high, "tanh_loc": False}
+        dist_keys = ["loc", "scale"]
+        if distribution == "normal":
+            dist_cls, dist_kwargs = IndependentNormal, {"tanh_loc": False}
+        else:
+            low, high = _bounds(task)
+            dist_cls, dist_kwargs = TanhNormal, {"low": low, "high": high, "tanh_loc": False}
     if conditioning is not None:
         net = TensorDictSequential(conditioning, net)
     return ProbabilisticActor(net, in_keys=dist_keys, out_keys=[action_key], distribution_class=dist_cls,
@@ -84,15 +113,31 @@ def make_critic(in_dim: int, *, hidden: Sequence[int] = (64, 64), in_key: Nested
     return ValueOperator(_mlp(in_dim, 1, hidden, 1.0), in_keys=[in_key], out_keys=[value_key])
 
 
-def make_ppo_modules(task, conditioning, *, hidden: Sequence[int] = (64, 64)) -> tuple:
+def clips_actions(task, distribution: str) -> bool:
+    """Whether a ``distribution`` actor's env must clip the actions into the bounds before the simulator runs them
+    (``make_env(..., clip_actions=True)``): a ``"normal"`` actor on a continuous task, whose samples leave the
+    bounds; the collected data keeps the actor's sample, whose log-probability the loss reads.
+
+    Example:
+        >>> from torchrl_cadm.envs import get_task
+        >>> clips_actions(get_task("pendulum"), "normal"), clips_actions(get_task("cartpole"), "normal")
+        (True, False)
+    """
+    _check_distribution(distribution)
+    return distribution == "normal" and not task.discrete
+
+
+def make_ppo_modules(task, conditioning, *, hidden: Sequence[int] = (64, 64), distribution: str = "tanh_normal") -> tuple:
     """``(actor, critic)``, each ``conditioning`` (one shared module) then its head, reading the env's tensordict.
 
     Args:
         task: the task.
         conditioning: a :class:`~torchrl_cadm.modelfree.conditioning.PolicyInput` (writes the policy input).
         hidden: hidden widths of both heads.
+        distribution: the actor's continuous action distribution (see :func:`make_actor`).
     """
     key = conditioning.key("policy_input")
-    actor = make_actor(task, conditioning.input_dim, hidden=hidden, in_key=key, conditioning=conditioning)
+    actor = make_actor(task, conditioning.input_dim, hidden=hidden, in_key=key, conditioning=conditioning,
+                       distribution=distribution)
     critic = TensorDictSequential(conditioning, make_critic(conditioning.input_dim, hidden=hidden, in_key=key))
     return actor, critic

@@ -34,7 +34,8 @@ from torchrl_cadm.envs.task import Task
 
 
 def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, *, history_length: int,
-                  device: str | torch.device = "cpu") -> tuple[EnvBase, list[tuple[str, int, dict]]]:
+                  device: str | torch.device = "cpu", clip_actions: bool = False
+                  ) -> tuple[EnvBase, list[tuple[str, int, dict]]]:
     """A batched env with ``episodes_per_corner`` sub-envs pinned to each corner of each regime.
 
     Tasks the fused backend supports (all registered ones) get a :class:`~torchrl_cadm.envs.FusedTaskEnv` with
@@ -47,6 +48,7 @@ def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, 
         episodes_per_corner: sub-envs (episodes) per corner.
         history_length: K of the history transform.
         device: the env's device.
+        clip_actions: clip the actions into the bounds (see :func:`~torchrl_cadm.envs.make_env`; fused tasks only).
 
     Returns:
         ``(env, layout)``: ``layout[i] = (regime, corner index, corner)`` of sub-env ``i``.
@@ -57,8 +59,10 @@ def make_eval_env(task: Task, regimes: Sequence[str], episodes_per_corner: int, 
               for c, corner in enumerate(regime_corners(task, regime)) for _ in range(episodes_per_corner)]
     if FusedTaskEnv.supports(task):  # the default backend of make_env, with one pinned corner per env
         env = FusedTaskEnv(task, regimes[0], len(layout), device=device, history_length=history_length,
-                           corners_per_env=[[corner] for _, _, corner in layout])
+                           corners_per_env=[[corner] for _, _, corner in layout], clip_actions=clip_actions)
         return env, layout
+    if clip_actions:
+        raise ValueError(f"clip_actions=True needs a task the fused backend supports; {task.name!r} is not one")
     makers = [functools.partial(make_single_env, task.name, [corner], device) for _, _, corner in layout]
     batched = SerialEnv(len(makers), makers, device=device)
     return TransformedEnv(batched, batch_transforms(task, history_length)), layout

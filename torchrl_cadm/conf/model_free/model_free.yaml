@@ -40,6 +40,7 @@ loss:
 networks:
   hidden: [64, 64]      # tanh MLPs for policy and value (paper)
   normalize_observations: true  # running mean / std of the raw policy inputs (see docs/modelfree.md)
+  distribution: tanh_normal  # tanh_normal | normal (the original's unsquashed Gaussian, clipped by the env; continuous actions)
 
 context:
   cadm_run_dir: null    # ppo_cadm: a cadm_vanilla / cadm_pets run directory (its frozen context encoder)

@@ -10,7 +10,9 @@ recipe's size) is stepped repeatedly by:
   TanhNormal log-probability of the stored action (its inverse tanh and Jacobian) and the entropy estimated from
   one reparameterized draw (``ClipPPOLoss``'s estimate for a TanhNormal, which has no closed form), value clipping;
 * ``torchrl``: TorchRL's stock ``ClipPPOLoss`` on the same actor and critic (its TensorDict output);
-* ``gaussian``: the same networks with SB3's loss arithmetic (an unsquashed Normal, its closed-form entropy, no
+* ``fused_normal``: what ``recipes/ppo.py networks.distribution=normal`` runs: the fused loss of an unsquashed
+  Gaussian actor (the closed-form entropy, no draw), on a batch that actor collected;
+* ``gaussian``: the same networks as ``fused`` with SB3's loss arithmetic (an unsquashed Normal, its closed-form entropy, no
   draw): what the distribution costs, apart from any library;
 * ``sb3`` (when stable-baselines3 is installed): SB3's own ``MlpPolicy`` (same sizes) through its
   ``evaluate_actions`` and the loss its ``PPO.train`` computes per minibatch.
@@ -47,6 +49,7 @@ from torchrl_cadm.envs import get_task, make_env  # noqa: E402
 from torchrl_cadm.metadata import provenance  # noqa: E402
 from torchrl_cadm.modelfree import build_ppo  # noqa: E402
 from torchrl_cadm.modelfree.config import resolve_ppo_config  # noqa: E402
+from torchrl_cadm.modelfree.policies import clips_actions  # noqa: E402
 from torchrl_cadm.training.harness import parameters  # noqa: E402
 
 PARTS = ("loss", "backward", "optimizer")
@@ -67,11 +70,12 @@ def _timed_step(loss_fn, params, optimizer) -> dict[str, float]:
     return {"loss": t1 - t0, "backward": t2 - t1, "optimizer": t3 - t2}
 
 
-def _ours(task, minibatch_rows: int):
+def _ours(task, minibatch_rows: int, distribution: str = "tanh_normal"):
     """The recipe's PPO parts, one collected batch and the 500-row minibatch ``update`` would step."""
-    cfg = resolve_ppo_config({"method": "ppo", "env": {"task": task.name}})
+    cfg = resolve_ppo_config({"method": "ppo", "env": {"task": task.name}, "networks": {"distribution": distribution}})
     parts = build_ppo(cfg, task)
-    env = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=0, history_length=0)
+    env = make_env(task, "train", num_envs=cfg["env"]["num_envs"], seed=0, history_length=0,
+                   clip_actions=clips_actions(task, distribution))
     collector = Collector(env, parts["policy"], frames_per_batch=cfg["collector"]["frames_per_batch"],
                           total_frames=cfg["collector"]["frames_per_batch"], device="cpu")
     data = next(iter(collector))
@@ -149,8 +153,12 @@ def variants(task, minibatch_rows: int = 500) -> dict:
     def adam(ps):
         return torch.optim.Adam(ps, lr=LR, eps=float(cfg["optim"]["eps"]), foreach=True)
 
+    _, normal_parts, normal_batch = _ours(task, minibatch_rows, "normal")
+    normal_params = parameters(normal_parts["actor"], normal_parts["critic"], trainable_only=True)
+    normal_batch = normal_batch.select(*normal_parts["loss"].read_keys, strict=False)
     out = {
         "fused": (lambda: total(parts["loss"].terms(fused_batch)), params, adam(params)),
+        "fused_normal": (lambda: total(normal_parts["loss"].terms(normal_batch)), normal_params, adam(normal_params)),
         "torchrl": (lambda: total(stock(batch.clone(False))), params, adam(params)),
         "gaussian": (_gaussian_loss(parts, batch, lo["clip_epsilon"], lo["entropy_coeff"], lo["critic_coeff"]),
                      params, adam(params)),

@@ -12,7 +12,7 @@ def test_variants_and_measurement():
     bench = load_benchmark("ppo_update_breakdown")
     torch.manual_seed(0)
     named = bench.variants(get_task("pendulum"), minibatch_rows=64)
-    assert {"fused", "torchrl", "gaussian"} <= set(named)
+    assert {"fused", "fused_normal", "torchrl", "gaussian"} <= set(named)
     totals = {}
     for name, (fn, params, _) in named.items():
         torch.manual_seed(1)  # the entropy draw of both TanhNormal losses

@@ -87,9 +87,11 @@ def protocol_name(run: dict) -> str:
     return " + ".join([run["preset"], *extra])
 
 
-#: paired differences below each task: the CaDM rows against their baselines, and the oracle (the true physics as
-#: the context, our row) against Vanilla DM: how much any context could add on that task
-PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"), ("Oracle DM (ours)", "Vanilla DM"))
+#: paired differences below each task: the CaDM rows against their baselines, Vanilla + CaDM against Stacked DM (the
+#: same history as a flat input instead of a context: the paper's comparison of the two ways to use it), and the
+#: oracle (the true physics as the context, our row) against Vanilla DM: how much any context could add on that task
+PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"), ("Vanilla + CaDM", "Stacked DM"),
+         ("Oracle DM (ours)", "Vanilla DM"))
 #: the pairs whose returns are also shown corner by corner on the 1000-step tasks
 CORNER_PAIRS = PAIRS[:2]
 CLASSIC_TASKS = ("cartpole", "pendulum")

@@ -92,8 +92,8 @@ def protocol_name(run: dict) -> str:
 #: oracle (the true physics as the context, our row) against Vanilla DM: how much any context could add on that task
 PAIRS = (("Vanilla + CaDM", "Vanilla DM"), ("PE-TS + CaDM", "PE-TS"), ("Vanilla + CaDM", "Stacked DM"),
          ("Oracle DM (ours)", "Vanilla DM"))
-#: the pairs whose returns are also shown corner by corner on the 1000-step tasks
-CORNER_PAIRS = PAIRS[:2]
+#: the pairs whose returns are also shown corner by corner on the 1000-step tasks (every pair of a CaDM row)
+CORNER_PAIRS = PAIRS[:3]
 CLASSIC_TASKS = ("cartpole", "pendulum")
 #: what a protocol's part of the table says beside its rows
 PROTOCOL_NOTES = {

@@ -17,6 +17,19 @@ RUNS = os.path.join(HERE, "results", "table1_runs")
 PHASES = ("collect", "fit", "eval")
 
 
+def complete_runs(runs_dir: str, task: str, preset: str) -> dict[str, list[dict]]:
+    """The complete committed runs of one task and preset, ``{method: [results.json contents, by seed]}``."""
+    by_method: dict[str, list[dict]] = {}
+    for path in sorted(glob.glob(os.path.join(runs_dir, f"*-{task}-{preset}-s*.json"))):
+        with open(path) as f:
+            results = json.load(f)
+        if results.get("status") == "complete":
+            by_method.setdefault(results["method"], []).append(results)
+    if not by_method:
+        raise SystemExit(f"no complete {task} runs of preset {preset!r} in {runs_dir}")
+    return {m: sorted(rs, key=lambda r: r["seed"]) for m, rs in by_method.items()}
+
+
 def run_stats(results: dict) -> dict:
     """Minutes per phase and in all (``time_s`` summed over iterations), the evaluation's share, the number of fits
     and of those whose best epoch was the last one allowed, and how many physics combinations were drawn."""
@@ -53,18 +66,9 @@ def main(argv: list[str] | None = None) -> list[str]:
     parser.add_argument("--preset", default="cpu_mujoco")
     parser.add_argument("--runs", default=RUNS, help="folder of committed results files")
     args = parser.parse_args(argv)
-    by_method: dict[str, list[dict]] = {}
-    labels = {}
-    for path in sorted(glob.glob(os.path.join(args.runs, f"*-{args.task}-{args.preset}-s*.json"))):
-        with open(path) as f:
-            results = json.load(f)
-        if results.get("status") != "complete":
-            continue
-        by_method.setdefault(results["method"], []).append(run_stats(results))
-        labels[results["method"]] = results["method_label"]
-    if not by_method:
-        raise SystemExit(f"no complete {args.task} runs of preset {args.preset!r} in {args.runs}")
-    lines = [summary_line(labels[m], stats) for m, stats in by_method.items()]
+    runs = complete_runs(args.runs, args.task, args.preset)
+    by_method = {m: [run_stats(r) for r in results] for m, results in runs.items()}
+    lines = [summary_line(results[0]["method_label"], by_method[m]) for m, results in runs.items()]
     commits = sorted({s["commit"] for stats in by_method.values() for s in stats})
     print(f"{args.task}, preset {args.preset}, commit(s) {', '.join(commits)}:")
     for line in lines:

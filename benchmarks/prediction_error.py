@@ -5,9 +5,9 @@ The paper's Fig. 4b and its supplement. Per task and seed:
 1. random-action episodes of the training parameter set (the seed sets the env, the physics draws and the actions);
 2. every method is fit on those same transitions with ``fit_model`` (the same held-out episodes and shuffling; the
    model initialized from the seed; each method's original batches, ``ORIGINAL_FIT``) until the held-out prediction
-   loss has not improved for ``--patience`` epochs, the parameters of the best epoch restored (``--max-epochs`` is
-   a cap far above where the fits stop, so each runs to its held-out minimum; ``converged`` says whether every fit
-   stopped before the cap):
+   loss (CaDM's: forward + backward; ``--stop-on mse_forward`` watches the forward error alone) has not improved for
+   ``--patience`` epochs, the parameters of the best epoch restored (``--max-epochs`` is a cap far above where the
+   fits stop, so each runs to its held-out minimum; ``converged`` says whether every fit stopped before the cap):
 
    - ``vanilla_dm``: the 4x200 forward model, no context, one sample per transition in batches of 32 (``CaDMLoss``
      mode ``"one_step"``, ``batch_unit="sample"``), as the original's ``run_pets.py``;
@@ -123,6 +123,8 @@ METRIC = ("open-loop k-step MSE of the mean prediction (k = 1: one-step), mean o
           "transitions of fresh random-action test episodes, in raw observation units (k<h>) and standardised by "
           "each dimension's variance in the training data (std_k<h>); 'train' = new episodes with training-set "
           "physics; each model fit with its original batches to its best held-out epoch (early stopping)")  # fmt: skip
+#: what the early stop may watch (``fit_model``'s ``stop_on``): the loss trained on, or the forward model alone
+STOP_ON = ("prediction_loss", "mse_forward")
 #: test-data seed of regime i for training seed s: TEST_SEED * (i + 1) + s (never a training seed)
 TEST_SEED = 10_000
 
@@ -239,7 +241,7 @@ def run_seed(task, seed: int, methods, cfg: dict) -> dict:
         unit, batch = cfg["fits"][method]
         fit = fit_model(loss, train, epochs=cfg["max_epochs"], batch_size=batch, batch_unit=unit, lr=cfg["lr"],
                         valid_fraction=cfg["valid_fraction"], segment_length=cfg["segment_length"], seed=seed,
-                        patience=cfg["patience"])  # fmt: skip
+                        patience=cfg["patience"], stop_on=cfg["stop_on"])  # fmt: skip
         fit_s = time.time() - t1
         loss.eval()
         epochs = len(fit.train_loss)
@@ -433,7 +435,8 @@ def task_config(task, args) -> dict:
     episodes, max_epochs = DEFAULTS[task.name]
     cfg = {"train_episodes": args.train_episodes or episodes, "train_steps": args.train_steps or task.episode_length,
            "test_episodes": args.test_episodes, "test_steps": args.test_steps or task.episode_length,
-           "max_epochs": args.max_epochs or max_epochs, "patience": args.patience, "hidden": list(args.hidden),
+           "max_epochs": args.max_epochs or max_epochs, "patience": args.patience, "stop_on": args.stop_on,
+           "hidden": list(args.hidden),
            "encoder_hidden": list(args.encoder_hidden), "context_dim": args.context_dim,
            "history_length": args.history, "segment_length": args.history, "beta": args.beta,
            "fits": {m: list(fit) for m, fit in ORIGINAL_FIT.items()}, "lr": args.lr,
@@ -511,6 +514,9 @@ def main(argv=None):
     parser.add_argument("--test-steps", type=int, default=None, help="default: the task's episode length")
     parser.add_argument("--max-epochs", type=int, default=None, help="the cap of the early stop (default per task)")
     parser.add_argument("--patience", type=int, default=5, help="epochs without a better held-out loss")
+    parser.add_argument("--stop-on", default="prediction_loss", choices=STOP_ON,
+                        help="the held-out quantity the early stop watches: the forward + backward prediction "
+                        "loss (default), or the forward error alone")  # fmt: skip
     parser.add_argument("--valid-fraction", type=float, default=0.1, help="held-out share of the train episodes")
     parser.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200])
     parser.add_argument("--encoder-hidden", type=int, nargs="+", default=[256, 128, 64])

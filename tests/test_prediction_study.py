@@ -78,6 +78,34 @@ def test_without_patience_nothing_changes(train_data):
     assert _held_out_loss(loss, train_data) == pytest.approx(min(plain.valid_loss), rel=1e-5)
 
 
+def test_early_stopping_can_watch_the_forward_error_alone(train_data):
+    loss, fit = _fit(train_data, patience=2, stop_on="mse_forward")
+    forward = fit.metrics["valid/mse_forward"]
+    assert fit.stopped_early and forward[fit.best_epoch] == min(forward)
+    assert len(forward) == fit.best_epoch + 1 + 2  # 2 epochs without a better held-out forward error
+    index = SegmentIndex(episode_ids(train_data), M)
+    _, valid = index.split_by_episode(0.1, torch.Generator().manual_seed(SEED))
+    loss.eval()
+    now = evaluate_segments(loss, train_data, index, valid)["mse_forward"]
+    assert now == pytest.approx(forward[fit.best_epoch], rel=1e-5)  # that epoch's parameters restored
+    # scripted held-out values: the forward + backward loss is lowest at epoch 1, the forward error at epoch 4
+    scripted = [{"prediction_loss": p, "mse_forward": f}
+                for p, f in zip([3, 1, 2, 2, 2, 2, 2, 2], [5, 4, 3, 2, 1, 2, 2, 2])]
+    watched = {}
+    for stop_on in ("prediction_loss", "mse_forward"):
+        script = iter(scripted)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("torchrl_cadm.training.fit._evaluate_units", lambda *a: dict(next(script)))
+            watched[stop_on] = fit_model(_cadm_loss(), train_data, epochs=8, segment_length=M, seed=SEED,
+                                         patience=2, stop_on=stop_on)
+    assert watched["prediction_loss"].best_epoch == 1 and len(watched["prediction_loss"].valid_loss) == 4
+    assert watched["mse_forward"].best_epoch == 4 and len(watched["mse_forward"].valid_loss) == 7
+    with pytest.raises(ValueError, match="valid choices: .*mse_forward"):
+        fit_model(_cadm_loss(), train_data, epochs=2, segment_length=M, patience=2, stop_on="forward_error")
+    with pytest.raises(ValueError, match="patience=None runs every epoch"):
+        fit_model(_cadm_loss(), train_data, epochs=2, segment_length=M, stop_on="mse_forward")
+
+
 def test_early_stopping_needs_held_out_episodes(train_data):
     with pytest.raises(ValueError, match="valid_fraction=0"):
         fit_model(_cadm_loss(), train_data, epochs=2, valid_fraction=0.0, segment_length=M, patience=2)

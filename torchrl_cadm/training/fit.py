@@ -10,8 +10,8 @@ Procedure (the original's ``fit``, without its inert early stop; ``patience`` ad
 4. per epoch: the train units in batches of ``batch_size`` (one Adam step per batch on the sum of the
    ``loss_*`` entries), then the held-out loss (forward + backward prediction terms, no regularizers) over
    every held-out unit, every member on the same ones;
-5. with ``patience``: stop once the held-out loss has not improved (strictly below its best so far) for
-   ``patience`` epochs in a row, or at ``epochs`` (the cap), and load the parameters and buffers of the best
+5. with ``patience``: stop once the held-out loss (or the entry ``stop_on`` names) has not improved (strictly
+   below its best so far) for ``patience`` epochs in a row, or at ``epochs`` (the cap), and load the parameters and buffers of the best
    epoch back into ``loss_module`` (the optimizer's state is left as it was at the last epoch).
 
 Batch units (``protocol.batch_unit`` in the recipes). ``N`` is the number of train frames, ``M`` the segment
@@ -294,6 +294,7 @@ def fit_model(
     done_key: NestedKey = DONE_KEY,
     progress: bool = False,
     patience: int | None = None,
+    stop_on: str = "prediction_loss",
     precision: str = "fp32",
 ) -> FitResult:
     """Fit ``loss_module`` on the transitions stored in ``buffer``.
@@ -325,6 +326,10 @@ def fit_model(
             prediction loss: stop when it has not improved for ``p`` epochs, ``epochs`` being the cap, and restore
             the parameters of the best epoch (``FitResult.best_epoch``, ``stopped_early``). Needs held-out
             episodes: a ``ValueError`` when ``valid_fraction`` is 0 or the split holds none out.
+        stop_on: the held-out quantity ``patience`` watches: ``"prediction_loss"`` (default: the forward plus
+            the backward prediction terms, what ``valid_loss`` records) or any entry of the loss output, e.g.
+            ``"mse_forward"`` (the forward model alone, what a planner uses; CaDM's backward term can stop
+            improving while the forward one still falls). ``best_epoch`` is then that quantity's minimum.
         precision: the matmuls of the training steps: ``"fp32"`` (default), ``"bf16"`` (autocast; the weights,
             gradients and Adam state stay fp32) or ``"tf32"`` (CUDA); see :mod:`torchrl_cadm.precision`. The
             held-out losses are always computed in fp32.
@@ -347,6 +352,9 @@ def fit_model(
         if valid_fraction <= 0:
             raise ValueError(f"patience={patience} stops on the held-out loss, but valid_fraction={valid_fraction} "
                              "holds no episode out: pass valid_fraction > 0 (e.g. 0.1), or patience=None")
+    elif stop_on != "prediction_loss":
+        raise ValueError(f"stop_on={stop_on!r} chooses what early stopping watches, but patience=None runs every "
+                         "epoch: pass patience (e.g. 5) or leave stop_on at 'prediction_loss'")
     if segment_length is None:
         segment_length = getattr(getattr(buffer, "sampler", None), "segment_length", 10)
     check_precision(precision, _device(loss_module))
@@ -423,8 +431,12 @@ def fit_model(
         if progress:
             epoch_iter.set_postfix(train=result.train_loss[-1], valid=result.valid_loss[-1])
         if patience is not None:
-            if result.valid_loss[-1] < best_loss:  # nan never improves
-                best_loss, result.best_epoch, waited = result.valid_loss[-1], epoch, 0
+            if stop_on not in valid:
+                raise ValueError(f"stop_on={stop_on!r} is not a held-out entry of this loss; valid choices: "
+                                 f"{', '.join(sorted(valid))}")
+            watched = valid[stop_on]
+            if watched < best_loss:  # nan never improves
+                best_loss, result.best_epoch, waited = watched, epoch, 0
                 best_state = {k: v.detach().clone() for k, v in loss_module.state_dict().items()}
             else:
                 waited += 1

@@ -28,8 +28,6 @@ from run_times import RUNS, complete_runs  # noqa: E402
 
 from torchrl_cadm.metadata import provenance  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-
 
 def kept_errors(fit: dict) -> dict:
     """Held-out and training forward MSE at the epoch whose parameters the fit kept."""

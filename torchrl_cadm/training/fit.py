@@ -11,8 +11,9 @@ Procedure (the original's ``fit``, without its inert early stop; ``patience`` ad
    ``loss_*`` entries), then the held-out loss (forward + backward prediction terms, no regularizers) over
    every held-out unit, every member on the same ones;
 5. with ``patience``: stop once the held-out loss (or the entry ``stop_on`` names) has not improved (strictly
-   below its best so far) for ``patience`` epochs in a row, or at ``epochs`` (the cap), and load the parameters and buffers of the best
-   epoch back into ``loss_module`` (the optimizer's state is left as it was at the last epoch).
+   below its best so far) for ``patience`` epochs in a row, or at ``epochs`` (the cap), and load the parameters
+   and buffers of the best epoch back into ``loss_module`` (the optimizer's state is left as it was at the last
+   epoch).
 
 Batch units (``protocol.batch_unit`` in the recipes). ``N`` is the number of train frames, ``M`` the segment
 length, ``B`` the batch size:
